@@ -1,0 +1,145 @@
+"""The ``companion`` command.
+
+    companion config schema              print the swarm.yaml JSON Schema
+    companion config check FILE          validate a swarm.yaml (exit 0 ok, 2 bad)
+    companion check --config FILE        Theorem 1, (10) and the numerical verdict (exit 0 pass, 1 fail)
+
+Exit status 2 means the input (arguments or config) is unusable; the error
+names the file, line and key.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from . import __version__
+from .config import ConfigError, json_schema, load_config
+
+
+def _err(msg: str) -> int:
+    print(f"companion: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def cmd_config_schema(args) -> int:
+    print(json.dumps(json_schema(), indent=2))
+    return 0
+
+
+def cmd_config_check(args) -> int:
+    try:
+        cfg = load_config(args.file)
+    except ConfigError as exc:
+        for line in exc.lines:
+            print(f"companion: error: {line}", file=sys.stderr)
+        return 2
+    print(f"{args.file}: ok: swarm {cfg.swarm!r}, {cfg.n} agents, T = {cfg.T:g} s, axes = {cfg.axes}")
+    return 0
+
+
+def check_report(cfg) -> tuple[dict, list[str], bool]:
+    """Run the stability check for a config: (json-able dict, text lines, passed)."""
+    from .core.formation import max_feasibility_defect
+    from .core.stability import check
+    from .scenario import build
+
+    sc = build(cfg)
+    horizon = max(sc.schedule.period, int(round(cfg.sim.duration / sc.T)))
+    defect = max_feasibility_defect(sc.formation, sc.T, horizon, exact=sc.exact)
+    r = check(sc.schedule, sc.tau, sc.tau_max, sc.gains, sc.T, defect)
+    g = sc.gains
+    lines = [f"swarm {sc.name!r}: N = {sc.n}, T = {sc.T:g} s, gains k11 = {g.k11:g}, k12 = {g.k12:g}, "
+             f"k21 = {g.k21:g}, k22 = {g.k22:g}, tau_max = {sc.tau_max} samples",
+             f"d_max (largest diagonal entry of L over all topologies in use) = {r.d_max:g}",
+             "Theorem 1 (i):"]
+    for c in r.theorem1:
+        lines.append(f"  [{'ok' if c.ok else 'FAIL'}] {c.name}: {c.detail}")
+    lines.append(f"  => Theorem 1 {'holds' if r.theorem1_holds else 'does not apply'}")
+    mu = r.spanning_tree_window
+    lines.append("Theorem 1 (ii): " + (f"every window of {mu} samples ({mu * sc.T:g} s) has a spanning-tree union"
+                                       if mu else "FAIL: no window length gives a spanning-tree union"))
+    lines.append(f"Feasibility (10): max |h_p(k+1) - h_p(k) - T h_v(k)| = {r.feasibility_defect:.3g} m "
+                 f"over {horizon} samples ({'met' if r.feasible else 'NOT met'})")
+    nv = r.numeric
+    lines.append(f"Numerical check ({'on the quotient by the consensus direction' if nv.quotient else 'full state'}):")
+    lines.append(f"  spectral radius of the transition over one schedule period ({nv.period} samples) = "
+                 f"{nv.rho_period:.6g} => {'stable' if nv.stable else 'UNSTABLE'}")
+    if nv.stable:
+        lines.append(f"  per-step contraction {nv.rate_per_step:.6f}; error /1000 in about {nv.settling_time_s:.1f} s")
+    lines.append(f"  arbitrary switching among the graphs with dwell >= {nv.dwell} samples: joint spectral radius "
+                 f"per step in [{nv.jsr_lower:.6f}, {nv.jsr_upper:.6f}] ({nv.jsr_products} products)"
+                 + (" => stable under any such switching" if nv.jsr_upper < 1 else
+                    " => some switching sequence does not converge" if nv.jsr_lower >= 1 - 1e-12 else
+                    " => inconclusive"))
+    for note in nv.notes:
+        lines.append(f"  note: {note}")
+    if r.suggestion is not None:
+        s = r.suggestion
+        lines.append(f"Algorithm 1 suggests k11 = {s.k11:g}, k12 = {s.k12:g}, k21 = {s.k21:g}, k22 = {s.k22:g} "
+                     f"(Theorem 1 holds with d_max = {r.d_max:g}; numerically rho = "
+                     f"{r.suggestion_numeric.rho_period:.6g})")
+    if r.passed:
+        verdict = ("PASS: Theorem 1 holds" if r.theorem1_holds and nv.stable else
+                   "PASS: Theorem 1 does not apply, but the numerical check finds the system stable")
+        lines.append(verdict)
+    else:
+        lines += [f"FAIL: {reason}" for reason in r.reasons]
+    data = {
+        "passed": r.passed,
+        "d_max": r.d_max,
+        "theorem1": {"holds": r.theorem1_holds, "conditions": [c.__dict__ for c in r.theorem1]},
+        "spanning_tree_window": mu,
+        "feasibility_defect": r.feasibility_defect,
+        "feasible": r.feasible,
+        "numeric": {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in nv.as_dict().items()},
+        "suggestion": None if r.suggestion is None else r.suggestion.__dict__,
+        "reasons": r.reasons,
+    }
+    return data, lines, r.passed
+
+
+def cmd_check(args) -> int:
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        return _err(exc.first())
+    data, lines, passed = check_report(cfg)
+    if args.json:
+        print(json.dumps(data, indent=2))
+    else:
+        print("\n".join(lines))
+    return 0 if passed else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="companion", description="Time-varying formation control for PX4 swarms.")
+    p.add_argument("--version", action="version", version=f"companion {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    pc = sub.add_parser("config", help="the swarm.yaml schema and validation")
+    csub = pc.add_subparsers(dest="config_command", metavar="SUBCOMMAND", required=True)
+    csub.add_parser("schema", help="print the JSON Schema of swarm.yaml").set_defaults(func=cmd_config_schema)
+    cc = csub.add_parser("check", help="validate a swarm.yaml")
+    cc.add_argument("file")
+    cc.set_defaults(func=cmd_config_check)
+    ck = sub.add_parser("check", help="stability check: Theorem 1, feasibility (10), numerical verdict")
+    ck.add_argument("--config", required=True, metavar="FILE")
+    ck.add_argument("--json", action="store_true", help="machine-readable output")
+    ck.set_defaults(func=cmd_check)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help(sys.stderr)
+        return 2
+    return args.func(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,542 @@
+"""The ``swarm.yaml`` schema (pydantic v2) and its loader.
+
+One file describes the whole swarm; every daemon (``companion --id N``) and
+the simulator read the same file. Unknown keys are errors, and every error
+names the file, the line, the key path and what was expected, e.g.::
+
+    swarm.yaml:14: gains.k21: expected a number, got 'fast'
+
+Units: seconds, metres, m/s, m/s^2; positions are ENU (x east, y north, z up)
+unless a section says otherwise. Agent ids are the paper's 1-based ids.
+See docs/config.md for every key.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from sim_harness.plants import MultirotorParams
+
+
+class ConfigError(Exception):
+    """A config that cannot be used; ``lines`` holds one message per problem."""
+
+    def __init__(self, lines: list[str]):
+        self.lines = lines
+        super().__init__("\n".join(lines))
+
+    def first(self) -> str:
+        more = len(self.lines) - 1
+        return self.lines[0] + (f" (and {more} more problem{'s' * (more > 1)}: "
+                                f"'companion config check FILE' lists all)" if more else "")
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+AgentId = Annotated[int, Field(ge=1, le=65535)]
+
+
+# ----------------------------------------------------------------- control
+
+
+class GainsConfig(Strict):
+    """K1 = [k11, k12], K2 = [k21, k22] of protocol (5)."""
+
+    k11: Finite = Field(description="position gain on the agent's own formation error")
+    k12: Finite = Field(description="velocity gain on the agent's own formation error")
+    k21: Finite = Field(description="position gain on the relative error to neighbours")
+    k22: Finite = Field(description="velocity gain on the relative error to neighbours")
+
+
+class InitialState(Strict):
+    """Initial position and velocity for simulation (one value per axis)."""
+
+    p: list[Finite]
+    v: list[Finite]
+
+
+class AgentVehicle(Strict):
+    """Per-agent overrides of the ``vehicle`` section."""
+
+    driver: Literal["sim", "mavsdk"] | None = None
+    connection: str | None = Field(None, description="MAVLink connection for this agent, e.g. udpin://0.0.0.0:14541")
+    system_id: int | None = Field(None, ge=1, le=255, description="expected autopilot MAVLink system id")
+
+
+class AgentMocap(Strict):
+    """Per-agent motion-capture settings."""
+
+    rigid_body: int | None = Field(None, ge=0, description="rigid-body id in the mocap system (default: the agent id)")
+
+
+class AgentConfig(Strict):
+    id: AgentId = Field(description="the paper's agent index i (1..N)")
+    name: str | None = Field(None, description="a human name, e.g. uav1")
+    initial: InitialState | None = Field(None, description="initial state x_i(0) for simulation")
+    vehicle: AgentVehicle = AgentVehicle()
+    mocap: AgentMocap = AgentMocap()
+
+
+# --------------------------------------------------------------- formation
+
+
+class _FormationBase(Strict):
+    sampling: Literal["exact", "literal"] = Field(
+        "exact",
+        description="exact: h_v(k) = (h_p(k+1) - h_p(k)) / T so (10) holds exactly; "
+                    "literal: h_v = analytic derivative, as the paper writes it (breaks (10))",
+    )
+
+
+class CircleFormation(_FormationBase):
+    """The paper's circle: h_i = r [cos(w t + phi_i), sin(w t + phi_i)]."""
+
+    type: Literal["circle"]
+    radius: Positive
+    omega: Finite = Field(description="angular rate w, rad/s")
+    phases: list[Finite] | None = Field(None, description="phi_i in rad; default 2 pi (i - 1) / N")
+    center: list[Finite] | None = None
+
+
+class PolygonFormation(_FormationBase):
+    """A regular polygon of circumradius ``radius``, rotating at ``rotation_rate``."""
+
+    type: Literal["polygon"]
+    radius: Positive
+    rotation_rate: Finite = 0.0
+    phase: Finite = 0.0
+    center: list[Finite] | None = None
+
+
+class LineFormation(_FormationBase):
+    type: Literal["line"]
+    spacing: Positive
+    heading_deg: Finite = 0.0
+    rotation_rate: Finite = 0.0
+
+
+class WedgeFormation(_FormationBase):
+    type: Literal["wedge"]
+    spacing: Positive
+    angle_deg: Annotated[float, Field(gt=0, lt=180)] = 90.0
+    heading_deg: Finite = 0.0
+    rotation_rate: Finite = 0.0
+
+
+class OffsetsFormation(_FormationBase):
+    """Fixed offsets, one [x, y(, z)] per agent in id order, optionally rotating."""
+
+    type: Literal["offsets"]
+    offsets: list[list[Finite]]
+    rotation_rate: Finite = 0.0
+
+
+Shape = Annotated[
+    Union[CircleFormation, PolygonFormation, LineFormation, WedgeFormation, OffsetsFormation],
+    Field(discriminator="type"),
+]
+
+
+class SequenceStep(Strict):
+    start: NonNeg = Field(description="time (s) from the formation epoch at which this shape is reached")
+    shape: Shape
+
+
+class SequenceFormation(_FormationBase):
+    """A timed sequence of shapes with smooth (C2) transitions: a formation change in flight."""
+
+    type: Literal["sequence"]
+    transition: Positive = Field(2.0, description="blend duration in seconds")
+    steps: list[SequenceStep] = Field(min_length=1)
+
+
+FormationConfig = Annotated[
+    Union[CircleFormation, PolygonFormation, LineFormation, WedgeFormation, OffsetsFormation, SequenceFormation],
+    Field(discriminator="type"),
+]
+
+
+# ---------------------------------------------------------------- topology
+
+
+class GraphConfig(Strict):
+    """A communication graph. Either ``edges`` ([i, j] or [i, j, a_ij]: agent i
+    hears agent j) or a generated ``kind``."""
+
+    edges: list[list[Finite]] | None = None
+    undirected: bool = Field(False, description="each listed edge also in the other direction")
+    kind: Literal["directed_ring", "undirected_ring", "path", "star", "complete"] | None = None
+    root: AgentId = Field(1, description="centre of a star")
+    weight: Positive = Field(1.0, description="a_ij of generated edges")
+
+
+class ScheduleEntry(Strict):
+    graph: str
+    duration: Positive = Field(description="seconds; must be a whole number of samples T")
+
+
+class TopologyConfig(Strict):
+    """A fixed graph (``graph``) or a switching ``schedule`` over ``graphs``."""
+
+    graphs: dict[str, GraphConfig] = Field(min_length=1)
+    graph: str | None = Field(None, description="name of the fixed graph")
+    schedule: list[ScheduleEntry] | None = Field(None, description="graphs in turn, each for its duration")
+    repeat: bool = Field(True, description="repeat the schedule from t = 0; false: the last graph holds")
+
+
+class RandomDelays(Strict):
+    low: Annotated[int, Field(ge=0)] = 0
+    high: Annotated[int, Field(ge=0)]
+    seed: int = 0
+
+
+class DelayConfig(Strict):
+    """Delays tau_ij in samples (what i receives from j is tau_ij samples old)."""
+
+    tau_max: Annotated[int, Field(ge=0, le=1000)] = Field(
+        description="edges whose measured delay exceeds tau_max samples are dropped (Remark 4)")
+    default_tau: Annotated[int, Field(ge=0)] = Field(0, description="simulation: tau of pairs not listed")
+    tau: list[list[int]] = Field(default_factory=list, description="simulation: [i, j, tau_ij] entries")
+    symmetric: bool = Field(False, description="an entry [i, j, t] also sets tau_ji = t")
+    random: RandomDelays | None = Field(None, description="simulation: tau of unlisted pairs drawn uniformly")
+
+
+# ------------------------------------------------------------ flight parts
+
+
+class Geofence(Strict):
+    min: list[Finite] = Field(description="[x, y, z] lower corner, ENU metres")
+    max: list[Finite] = Field(description="[x, y, z] upper corner, ENU metres")
+
+
+class SafetyConfig(Strict):
+    """Limits the daemon enforces (the simulator reproduces the bare protocol
+    unless ``sim.apply_safety`` is set)."""
+
+    max_velocity: Positive = Field(3.5, description="horizontal velocity setpoint clamp, m/s")
+    max_acceleration: Positive = Field(10.0, description="acceleration setpoint clamp, m/s^2")
+    max_vertical_velocity: Positive = Field(1.0, description="vertical velocity clamp, m/s")
+    geofence: Geofence = Geofence(min=[-5.0, -5.0, 0.0], max=[5.0, 5.0, 3.0])
+    min_separation: Positive = Field(0.3, description="warning / hold distance to any neighbour, m")
+    mocap_timeout: Positive = Field(0.3, description="no pose for this long: hold (s)")
+    mocap_land_after: Positive = Field(2.0, description="no pose for this long: land (s)")
+    neighbour_timeout: Positive = Field(0.5, description="no state from a neighbour: drop its edge (s)")
+    hold_before_land: Positive = Field(3.0, description="geofence breach: hold this long, then land (s)")
+    watchdog_timeout: Positive = Field(0.2, description="loop stalled this long: safe setpoint (s)")
+    clock_offset_warn: Positive = Field(0.01, description="warn when a peer's clock is off by more (s)")
+
+
+class TransportConfig(Strict):
+    """Eclipse Zenoh session settings."""
+
+    mode: Literal["peer", "client"] = "peer"
+    connect: list[str] = Field(default_factory=list, description="endpoints, e.g. tcp/192.168.1.10:7447")
+    listen: list[str] = Field(default_factory=list)
+    multicast_scouting: bool = False
+    timestamping: bool = True
+    key_prefix: str | None = Field(None, description="default: the swarm name")
+    zenoh: dict[str, Any] = Field(default_factory=dict, description="passthrough: zenoh config key -> JSON value")
+
+
+class VehicleConfig(Strict):
+    """The vehicle driver: ``sim`` (in-process plant) or ``mavsdk`` (PX4)."""
+
+    driver: Literal["sim", "mavsdk"] = "sim"
+    connection: str = Field("udpin://0.0.0.0:14540", description="MAVSDK connection; agents may override")
+    instance_ports: bool = Field(True, description="mavsdk: agent i listens on 14540 + (i - 1) unless overridden")
+    takeoff_altitude: Positive = Field(1.2, description="m above home (the paper's 1.2 m)")
+    setpoint_mode: Literal["velocity_acceleration", "velocity"] = "velocity_acceleration"
+    yaw_deg: Finite = 0.0
+    connect_timeout: Positive = 30.0
+    offboard_retries: Annotated[int, Field(ge=0, le=20)] = 3
+    mocap_forward: Literal["odometry", "vision_position", "none"] = "odometry"
+    set_parameters: dict[str, float] = Field(
+        default_factory=dict, description="PX4 parameters to set at start (restored at exit); none by default")
+    plant: Literal["ideal", "realistic"] = Field("realistic", description="sim driver: the plant model")
+
+
+class MocapConfig(Strict):
+    driver: Literal["sim", "zenoh"] = "sim"
+    frame: Literal["enu", "ned", "optitrack_yup"] = "enu"
+    rate_hz: Positive = 20.0
+    velocity_source: Literal["estimator", "vehicle"] = "estimator"
+
+
+class LoggingConfig(Strict):
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    record: bool = True
+    record_dir: str = "records"
+
+
+class SimConfig(Strict):
+    duration: Positive = Field(40.0, description="seconds")
+    plant: Literal["ideal", "realistic"] = "ideal"
+    realistic: MultirotorParams = MultirotorParams()
+    apply_safety: bool = False
+    seed: int = 0
+
+
+class SwarmConfig(Strict):
+    swarm: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = Field(description="swarm name (zenoh key prefix)")
+    T: Positive = Field(description="sample period, s (the paper's 0.05 s)")
+    axes: Literal[2, 3] = Field(2, description="2: protocol on x, y (height held); 3: also on z")
+    gains: GainsConfig
+    agents: list[AgentConfig] = Field(min_length=1)
+    formation: FormationConfig
+    topology: TopologyConfig
+    delays: DelayConfig
+    safety: SafetyConfig = SafetyConfig()
+    transport: TransportConfig = TransportConfig()
+    vehicle: VehicleConfig = VehicleConfig()
+    mocap: MocapConfig = MocapConfig()
+    logging: LoggingConfig = LoggingConfig()
+    sim: SimConfig = SimConfig()
+
+    @field_validator("agents")
+    @classmethod
+    def _sorted(cls, agents: list[AgentConfig]) -> list[AgentConfig]:
+        return sorted(agents, key=lambda a: a.id)
+
+    @property
+    def n(self) -> int:
+        return len(self.agents)
+
+
+# ------------------------------------------------------------ cross checks
+
+
+def _cross_check(cfg: SwarmConfig) -> list[tuple[tuple, str]]:
+    """Checks that span sections; each problem with its key path."""
+    errs: list[tuple[tuple, str]] = []
+    n, d = cfg.n, cfg.axes
+    ids = [a.id for a in cfg.agents]
+    if ids != list(range(1, n + 1)):
+        errs.append((("agents",), f"agent ids must be 1..{n} without gaps or repeats, got {ids}"))
+    for a in cfg.agents:
+        if a.initial is not None:
+            for part in ("p", "v"):
+                if len(getattr(a.initial, part)) != d:
+                    errs.append((("agents", ids.index(a.id), "initial", part),
+                                 f"expected {d} values (axes: {d}), got {len(getattr(a.initial, part))}"))
+    errs += _check_formation(cfg.formation, n, d, ("formation",))
+    topo = cfg.topology
+    if (topo.graph is None) == (topo.schedule is None):
+        errs.append((("topology",), "give exactly one of 'graph' (fixed) or 'schedule' (switching)"))
+    for name, g in topo.graphs.items():
+        path = ("topology", "graphs", name)
+        if (g.edges is None) == (g.kind is None):
+            errs.append((path, "give exactly one of 'edges' or 'kind'"))
+        for m, e in enumerate(g.edges or []):
+            if len(e) not in (2, 3):
+                errs.append((path + ("edges", m), f"expected [i, j] or [i, j, a_ij], got {e}"))
+                continue
+            i, j = e[0], e[1]
+            for v in (i, j):
+                if v != int(v) or not 1 <= v <= n:
+                    errs.append((path + ("edges", m), f"agent id {v:g} is not one of 1..{n}"))
+            if i == j:
+                errs.append((path + ("edges", m), f"self loop [{i:g}, {j:g}]: a_ii must be 0"))
+            if len(e) == 3 and not e[2] > 0:
+                errs.append((path + ("edges", m), f"weight a_ij must be > 0, got {e[2]:g}"))
+        if g.kind == "star" and g.root > n:
+            errs.append((path + ("root",), f"agent id {g.root} is not one of 1..{n}"))
+    names = [topo.graph] if topo.graph is not None else [s.graph for s in topo.schedule or []]
+    for m, name in enumerate(names):
+        if name not in topo.graphs:
+            path = ("topology", "graph") if topo.graph is not None else ("topology", "schedule", m, "graph")
+            errs.append((path, f"no graph named {name!r} (defined: {', '.join(topo.graphs)})"))
+    for m, s in enumerate(topo.schedule or []):
+        samples = s.duration / cfg.T
+        if abs(samples - round(samples)) > 1e-6 or round(samples) < 1:
+            errs.append((("topology", "schedule", m, "duration"),
+                         f"{s.duration:g} s is not a whole number of samples (T = {cfg.T:g} s)"))
+    dl = cfg.delays
+    for m, e in enumerate(dl.tau):
+        path = ("delays", "tau", m)
+        if len(e) != 3:
+            errs.append((path, f"expected [i, j, tau_ij], got {e}"))
+            continue
+        i, j, t = e
+        if not (1 <= i <= n and 1 <= j <= n) or i == j:
+            errs.append((path, f"[{i}, {j}] is not a pair of distinct agent ids in 1..{n}"))
+        if t < 0:
+            errs.append((path, f"tau_ij must be >= 0 samples, got {t}"))
+    if dl.random is not None and dl.random.high < dl.random.low:
+        errs.append((("delays", "random"), "high must be >= low"))
+    for key in ("min", "max"):
+        if len(getattr(cfg.safety.geofence, key)) != 3:
+            errs.append((("safety", "geofence", key), "expected [x, y, z]"))
+    return errs
+
+
+def _check_formation(f, n: int, d: int, path: tuple) -> list[tuple[tuple, str]]:
+    errs = []
+    if isinstance(f, SequenceFormation):
+        if f.steps[0].start != 0:
+            errs.append((path + ("steps", 0, "start"), "the first step starts at 0"))
+        for m, (a, b) in enumerate(zip(f.steps, f.steps[1:])):
+            if b.start <= a.start:
+                errs.append((path + ("steps", m + 1, "start"), "start times must increase"))
+        for m, st in enumerate(f.steps):
+            errs += _check_formation(st.shape, n, d, path + ("steps", m, "shape"))
+        return errs
+    if isinstance(f, CircleFormation) and f.phases is not None and len(f.phases) != n:
+        errs.append((path + ("phases",), f"expected {n} phases (one per agent), got {len(f.phases)}"))
+    if getattr(f, "center", None) is not None and len(f.center) != d:
+        errs.append((path + ("center",), f"expected {d} values, got {len(f.center)}"))
+    if isinstance(f, OffsetsFormation):
+        if len(f.offsets) != n:
+            errs.append((path + ("offsets",), f"expected {n} offsets (one per agent), got {len(f.offsets)}"))
+        for m, o in enumerate(f.offsets):
+            if len(o) != d:
+                errs.append((path + ("offsets", m), f"expected {d} values, got {len(o)}"))
+    return errs
+
+
+# ----------------------------------------------------------------- loading
+
+
+class _Lines:
+    """Line numbers of every key path in a YAML document, and duplicate keys."""
+
+    def __init__(self, node):
+        self.lines: dict[tuple, int] = {}
+        self.duplicates: list[tuple[tuple, int]] = []
+        if node is not None:
+            self._walk(node, ())
+
+    def _walk(self, node, path: tuple) -> None:
+        self.lines.setdefault(path, node.start_mark.line + 1)
+        if isinstance(node, yaml.MappingNode):
+            seen = set()
+            for k, v in node.value:
+                key = k.value
+                if key in seen:
+                    self.duplicates.append((path + (key,), k.start_mark.line + 1))
+                seen.add(key)
+                self.lines[path + (key,)] = k.start_mark.line + 1
+                self._walk(v, path + (key,))
+        elif isinstance(node, yaml.SequenceNode):
+            for m, v in enumerate(node.value):
+                self._walk(v, path + (m,))
+
+    def line(self, path: tuple) -> int | None:
+        path = tuple(str(p) if not isinstance(p, int) else p for p in path)
+        while path not in self.lines and path:
+            path = path[:-1]
+        return self.lines.get(path)
+
+
+def format_path(loc) -> str:
+    out = ""
+    for p in loc:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out or "(top level)"
+
+
+_FRIENDLY = {
+    "extra_forbidden": "unknown key",
+    "missing": "required key is missing",
+    "float_parsing": "expected a number",
+    "float_type": "expected a number",
+    "int_parsing": "expected a whole number",
+    "int_type": "expected a whole number",
+    "int_from_float": "expected a whole number",
+    "bool_parsing": "expected true or false",
+    "bool_type": "expected true or false",
+    "string_type": "expected a string",
+    "list_type": "expected a list",
+    "dict_type": "expected a mapping",
+    "model_type": "expected a mapping",
+    "finite_number": "expected a finite number (not nan or inf)",
+}
+
+
+def _pydantic_lines(exc: ValidationError) -> list[tuple[tuple, str]]:
+    out = []
+    for e in exc.errors(include_url=False):
+        loc = tuple(p for p in e["loc"] if not (isinstance(p, str) and p in _TAGS))
+        kind = e["type"]
+        msg = _FRIENDLY.get(kind)
+        if kind == "extra_forbidden":
+            msg = f"unknown key {loc[-1]!r}"
+        elif kind == "union_tag_invalid":
+            msg = f"unknown type {e['input'].get('type')!r}; expected one of {e['ctx']['expected_tags']}" \
+                if isinstance(e.get("input"), dict) else e["msg"]
+        elif kind == "union_tag_not_found":
+            msg = f"missing key 'type'; expected one of {e['ctx'].get('expected_tags', '')}".rstrip()
+        elif msg is None:
+            msg = e["msg"][0].lower() + e["msg"][1:]
+        if kind not in ("missing", "extra_forbidden", "union_tag_not_found") and "input" in e \
+                and not isinstance(e["input"], (dict, list)):
+            msg += f", got {e['input']!r}"
+        out.append((loc, msg))
+    return out
+
+
+_TAGS = {"circle", "polygon", "line", "wedge", "offsets", "sequence"}
+
+
+def parse_config(data: Any, source: str = "<config>", lines: _Lines | None = None) -> SwarmConfig:
+    """Validate a loaded mapping; raises ConfigError with one line per problem."""
+    lines = lines or _Lines(None)
+
+    def fmt(loc, msg):
+        ln = lines.line(loc)
+        return f"{source}{':' + str(ln) if ln else ''}: {format_path(loc)}: {msg}"
+
+    problems = [fmt(p, f"duplicate key (first defined above line {ln})") for p, ln in lines.duplicates]
+    if not isinstance(data, dict):
+        raise ConfigError(problems + [f"{source}: expected a mapping of sections at the top level, "
+                                      f"got {type(data).__name__}"])
+    try:
+        cfg = SwarmConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(problems + [fmt(loc, msg) for loc, msg in _pydantic_lines(exc)]) from None
+    problems += [fmt(loc, msg) for loc, msg in _cross_check(cfg)]
+    if problems:
+        raise ConfigError(problems)
+    return cfg
+
+
+def load_config(path: str | Path) -> SwarmConfig:
+    """Read and validate a swarm.yaml; raises ConfigError naming what is wrong."""
+    path = Path(path)
+    name = path.name
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError([f"{path}: no such file"]) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError([f"{path}: cannot read: {exc}"]) from None
+    return parse_config_text(text, name)
+
+
+def parse_config_text(text: str, source: str = "<config>") -> SwarmConfig:
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f":{mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ConfigError([f"{source}{where}: not valid YAML: {problem}"]) from None
+    return parse_config(data, source, _Lines(node))
+
+
+def json_schema() -> dict:
+    return SwarmConfig.model_json_schema()
+
+
+def samples(seconds: float, T: float) -> int:
+    return int(round(seconds / T))
+

@@ -1,0 +1,244 @@
+"""Time-varying formation vectors h_i(k) = [h_ip(k), h_iv(k)] and h_ia(k).
+
+A formation is a smooth function of time giving every agent's desired
+position offset p_i(t) (shape (N, D)). It is turned into the sampled formation
+vector of the paper in one of two ways:
+
+* ``exact`` (default): h_ip(k) = p_i(kT) and h_iv(k) = (h_ip(k+1) - h_ip(k)) / T,
+  so the feasibility condition (10), h_ip(k+1) = h_ip(k) + T h_iv(k), holds
+  exactly (to rounding) for any shape;
+* ``literal``: h_iv(k) = dp_i/dt (kT), the analytic velocity, as the paper's
+  Section 4 writes its circle. That violates (10) by about T^2 w^2 r / 2 per
+  sample and leaves a persistent formation error.
+
+In both cases h_ia(k) = (h_iv(k+1) - h_iv(k)) / T, eq. (6).
+
+Pure functions and immutable objects over numpy arrays; no IO, no clocks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class Formation:
+    """Desired offsets p_i(t) of N agents in D axes."""
+
+    n: int
+    dim: int
+
+    def positions(self, t: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
+        """p_i(t) for each time in t: shape (len(t), N, D)."""
+        raise NotImplementedError
+
+    def velocities(self, t: np.ndarray) -> np.ndarray:
+        """Analytic dp_i/dt (used only by the ``literal`` sampling).
+
+        The default is a central difference, accurate to ~1e-9 for smooth shapes.
+        """
+        t = np.asarray(t, dtype=float)
+        dt = 1e-5
+        return (self.positions(t + dt) - self.positions(t - dt)) / (2 * dt)
+
+
+def _rotation_z(angle: np.ndarray, dim: int) -> np.ndarray:
+    """Rotation matrices about z for each angle: shape (len(angle), D, D)."""
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.zeros((angle.size, dim, dim))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1] = c, -s, s, c
+    if dim == 3:
+        R[:, 2, 2] = 1.0
+    return R
+
+
+@dataclass(frozen=True)
+class RigidFormation(Formation):
+    """Fixed offsets, optionally rotating about the z axis at ``rotation_rate``.
+
+    p_i(t) = R_z(rotation_rate * t + phase) @ offsets_i + center.
+    The paper's circle is a square of radius r rotating at w = 3.14 rad/s.
+    """
+
+    offsets: np.ndarray
+    rotation_rate: float = 0.0
+    phase: float = 0.0
+    center: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        off = np.array(self.offsets, dtype=float)
+        if off.ndim != 2 or off.shape[1] not in (2, 3) or off.shape[0] < 1:
+            raise ValueError(f"formation offsets must have shape (N, 2|3), got {off.shape}")
+        if not np.all(np.isfinite(off)):
+            raise ValueError("formation offsets must be finite")
+        c = np.zeros(off.shape[1]) if self.center is None else np.array(self.center, dtype=float)
+        if c.shape != (off.shape[1],):
+            raise ValueError(f"formation center must have {off.shape[1]} components")
+        off.setflags(write=False)
+        c.setflags(write=False)
+        object.__setattr__(self, "offsets", off)
+        object.__setattr__(self, "center", c)
+
+    @property
+    def n(self) -> int:  # type: ignore[override]
+        return self.offsets.shape[0]
+
+    @property
+    def dim(self) -> int:  # type: ignore[override]
+        return self.offsets.shape[1]
+
+    def positions(self, t):
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        R = _rotation_z(self.rotation_rate * t + self.phase, self.dim)
+        return np.einsum("kab,nb->kna", R, self.offsets) + self.center
+
+    def velocities(self, t):
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        rel = self.positions(t) - self.center
+        v = np.zeros_like(rel)
+        v[..., 0] = -self.rotation_rate * rel[..., 1]
+        v[..., 1] = self.rotation_rate * rel[..., 0]
+        return v
+
+
+def circle(n: int, radius: float, omega: float, *, phases=None, dim: int = 2, center=None) -> RigidFormation:
+    """The paper's circle: h_i = r [cos(wt + phi_i), sin(wt + phi_i)].
+
+    Default phases phi_i = 2 pi (i - 1) / N, which is (i - 1) pi / 2 for the
+    paper's four agents.
+    """
+    phases = 2 * np.pi * np.arange(n) / n if phases is None else np.asarray(phases, dtype=float)
+    if phases.shape != (n,):
+        raise ValueError(f"circle needs {n} phases, got {phases.shape[0]}")
+    off = np.zeros((n, dim))
+    off[:, 0] = radius * np.cos(phases)
+    off[:, 1] = radius * np.sin(phases)
+    return RigidFormation(off, rotation_rate=omega, center=center)
+
+
+def polygon(n: int, radius: float, *, rotation_rate: float = 0.0, phase: float = 0.0, dim: int = 2, center=None):
+    """A regular N-gon of circumradius ``radius``, optionally rotating."""
+    return RigidFormation(circle(n, radius, 0.0, dim=dim).offsets, rotation_rate=rotation_rate, phase=phase, center=center)
+
+
+def line(n: int, spacing: float, *, heading_deg: float = 0.0, dim: int = 2, rotation_rate: float = 0.0):
+    """Agents evenly spaced on a line through the centre, along ``heading_deg``."""
+    s = (np.arange(n) - (n - 1) / 2) * spacing
+    off = np.zeros((n, dim))
+    h = math.radians(heading_deg)
+    off[:, 0], off[:, 1] = s * math.cos(h), s * math.sin(h)
+    return RigidFormation(off, rotation_rate=rotation_rate)
+
+
+def wedge(n: int, spacing: float, *, angle_deg: float = 90.0, heading_deg: float = 0.0, dim: int = 2,
+          rotation_rate: float = 0.0):
+    """A V (wedge): agent 1 at the apex, the others alternately on the left and
+    right arms, ``spacing`` apart along each arm; centred on its mean."""
+    half = math.radians(angle_deg) / 2
+    pts = [(0.0, 0.0)]
+    for m in range(1, n):
+        rank = (m + 1) // 2
+        side = 1.0 if m % 2 else -1.0
+        pts.append((-rank * spacing * math.cos(half), side * rank * spacing * math.sin(half)))
+    pts = np.array(pts)
+    pts -= pts.mean(axis=0)
+    h = math.radians(heading_deg)
+    rot = np.array([[math.cos(h), -math.sin(h)], [math.sin(h), math.cos(h)]])
+    off = np.zeros((n, dim))
+    off[:, :2] = pts @ rot.T
+    return RigidFormation(off, rotation_rate=rotation_rate)
+
+
+def smootherstep(s: np.ndarray) -> np.ndarray:
+    """6 s^5 - 15 s^4 + 10 s^3 on [0, 1]: C2 blend with zero velocity and
+    acceleration at both ends."""
+    s = np.clip(s, 0.0, 1.0)
+    return s * s * s * (s * (6 * s - 15) + 10)
+
+
+@dataclass(frozen=True)
+class FormationSequence(Formation):
+    """A timed sequence of shapes: shape m is held from ``start_times[m]``; the
+    change from shape m-1 to m blends their positions over ``transition``
+    seconds with :func:`smootherstep`, so the commanded acceleration stays
+    bounded during a formation change in flight."""
+
+    shapes: tuple[Formation, ...]
+    start_times: tuple[float, ...]
+    transition: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not self.shapes or len(self.shapes) != len(self.start_times):
+            raise ValueError("a formation sequence needs one start time per shape")
+        if self.start_times[0] != 0.0:
+            raise ValueError("the first shape of a sequence starts at t = 0")
+        if any(b <= a for a, b in zip(self.start_times, self.start_times[1:])):
+            raise ValueError("sequence start times must increase")
+        if any(s.n != self.shapes[0].n or s.dim != self.shapes[0].dim for s in self.shapes):
+            raise ValueError("all shapes of a sequence must have the same N and D")
+        if self.transition <= 0:
+            raise ValueError("transition must be > 0 s")
+
+    @property
+    def n(self) -> int:  # type: ignore[override]
+        return self.shapes[0].n
+
+    @property
+    def dim(self) -> int:  # type: ignore[override]
+        return self.shapes[0].dim
+
+    def positions(self, t):
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        out = self.shapes[0].positions(t)
+        for shape, t0 in zip(self.shapes[1:], self.start_times[1:]):
+            w = smootherstep((t - t0) / self.transition)[:, None, None]
+            active = w[:, 0, 0] > 0
+            if np.any(active):
+                out[active] = (1 - w[active]) * out[active] + w[active] * shape.positions(t[active])
+        return out
+
+
+@dataclass(frozen=True)
+class FormationSamples:
+    """h at sample indices k: h_ip (K, N, D), h_iv (K, N, D), h_ia (K, N, D)."""
+
+    k: np.ndarray
+    hp: np.ndarray
+    hv: np.ndarray
+    ha: np.ndarray
+
+
+def sample(formation: Formation, k, T: float, *, exact: bool = True) -> FormationSamples:
+    """Sample h_i(k) and h_ia(k) (eq. 6) at integer sample indices k."""
+    k = np.atleast_1d(np.asarray(k, dtype=np.int64))
+    t = k * T
+    p0, p1 = formation.positions(t), formation.positions(t + T)
+    if exact:
+        p2 = formation.positions(t + 2 * T)
+        hv0 = (p1 - p0) / T
+        hv1 = (p2 - p1) / T
+    else:
+        hv0 = formation.velocities(t)
+        hv1 = formation.velocities(t + T)
+    return FormationSamples(k=k, hp=p0, hv=hv0, ha=(hv1 - hv0) / T)
+
+
+def feasibility_defect(hp: np.ndarray, hv: np.ndarray, T: float) -> np.ndarray:
+    """Residual of condition (10): h_ip(k+1) - h_ip(k) - T h_iv(k).
+
+    ``hp`` and ``hv`` are samples at consecutive k along axis 0; the result
+    has one row fewer. Zero (to rounding) means h is feasible.
+    """
+    hp = np.asarray(hp, dtype=float)
+    hv = np.asarray(hv, dtype=float)
+    if hp.shape != hv.shape or hp.shape[0] < 2:
+        raise ValueError("hp and hv must have the same shape with at least two samples")
+    return hp[1:] - hp[:-1] - T * hv[:-1]
+
+
+def max_feasibility_defect(formation: Formation, T: float, steps: int, *, exact: bool = True) -> float:
+    """max |defect of (10)| over k = 0..steps-1 for a formation."""
+    s = sample(formation, np.arange(steps + 1), T, exact=exact)
+    return float(np.abs(feasibility_defect(s.hp, s.hv, T)).max())

@@ -1,0 +1,1 @@
+../sim_harness/scenarios/paper_section4.yaml

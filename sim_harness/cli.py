@@ -1,0 +1,125 @@
+"""The ``sim-harness`` command.
+
+    sim-harness run [--config FILE] --out DIR [--duration S] [--plant ideal|realistic] [--sampling exact|literal]
+    sim-harness paper --out DIR     the paper's Section 4, reproduced: exact circle, literal circle,
+                                    realistic plant and the stability check, with report.md
+
+Without --config, ``run`` uses the embedded paper_section4 scenario.
+Exit status: 0 ok, 1 a run failed its check, 2 unusable input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from importlib import resources
+from pathlib import Path
+
+from companion.config import ConfigError, SwarmConfig, load_config, parse_config_text
+
+EMBEDDED = "paper_section4.yaml"
+
+
+def embedded_config() -> SwarmConfig:
+    text = resources.files("sim_harness.scenarios").joinpath(EMBEDDED).read_text(encoding="utf-8")
+    return parse_config_text(text, f"(embedded) {EMBEDDED}")
+
+
+def _override(cfg: SwarmConfig, args) -> SwarmConfig:
+    sim = cfg.sim
+    if args.duration is not None:
+        sim = sim.model_copy(update={"duration": args.duration})
+    if args.plant is not None:
+        sim = sim.model_copy(update={"plant": args.plant})
+    upd = {"sim": sim}
+    if args.sampling is not None:
+        upd["formation"] = cfg.formation.model_copy(update={"sampling": args.sampling})
+    return cfg.model_copy(update=upd)
+
+
+def run_one(cfg: SwarmConfig, out: Path, *, figures: bool = True, show_progress: bool = True) -> dict:
+    from companion.scenario import build
+
+    from .report import write_all
+    from .sim import simulate
+
+    sc = build(cfg)
+    steps = int(round(cfg.sim.duration / cfg.T))
+    limits = (cfg.safety.max_velocity, cfg.safety.max_acceleration) if cfg.sim.apply_safety else None
+    kwargs = dict(plant=cfg.sim.plant, params=cfg.sim.realistic, seed=cfg.sim.seed, limits=limits)
+    if show_progress and sys.stderr.isatty() and steps * sc.n > 20000:
+        from rich.progress import Progress
+
+        with Progress(transient=True) as bar:
+            task = bar.add_task(f"simulating {sc.n} agents", total=steps)
+            res = simulate(sc, steps, progress=lambda k: bar.update(task, completed=k), **kwargs)
+    else:
+        res = simulate(sc, steps, **kwargs)
+    return write_all(res, out, figures=figures)
+
+
+def format_summary(s: dict) -> str:
+    lines = [
+        f"{s['scenario']}: {s['agents']} agents, {s['plant']} plant, {s['sampling']} formation sampling, "
+        f"{s['steps']} samples of T = {s['T']:g} s",
+        f"  formation error Df: initial {s['formation_error_initial']:.4g}, final {s['formation_error_final']:.3g}, "
+        f"max over the last 10 s {s['formation_error_max_last_10s']:.3g}",
+        f"  feasibility defect of h (10): {s['feasibility_defect_max']:.3g} m",
+    ]
+    if "velocity_amplitude_agent1" in s:
+        lines.append(f"  agent 1, last 10 s: velocity amplitude {s['velocity_amplitude_agent1']:.4g} m/s, "
+                     f"input amplitude {s['input_amplitude_agent1']:.4g} m/s^2")
+    return "\n".join(lines)
+
+
+def cmd_run(args) -> int:
+    try:
+        cfg = load_config(args.config) if args.config else embedded_config()
+        cfg = _override(cfg, args)
+    except ConfigError as exc:
+        print(f"sim-harness: error: {exc.first()}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    s = run_one(cfg, out, figures=not args.no_figures)
+    print(format_summary(s))
+    print(f"  wrote {out / 'summary.json'}, {out / 'trajectory.csv'}" + ("" if args.no_figures else ", fig5-8 PNGs"))
+    return 0
+
+
+def cmd_paper(args) -> int:
+    from .paper import reproduce
+
+    out = Path(args.out)
+    ok, text = reproduce(embedded_config(), out)
+    print(text)
+    return 0 if ok else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sim-harness", description="Simulate a companion swarm in one process.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    r = sub.add_parser("run", help="simulate a swarm.yaml (default: the embedded paper scenario)")
+    r.add_argument("--config", metavar="FILE", help="swarm.yaml (default: embedded paper_section4)")
+    r.add_argument("--out", required=True, metavar="DIR")
+    r.add_argument("--duration", type=float, metavar="S")
+    r.add_argument("--plant", choices=["ideal", "realistic"])
+    r.add_argument("--sampling", choices=["exact", "literal"], help="override formation.sampling")
+    r.add_argument("--no-figures", action="store_true")
+    r.set_defaults(func=cmd_run)
+    pp = sub.add_parser("paper", help="reproduce the paper's Section 4 with a report")
+    pp.add_argument("--out", required=True, metavar="DIR")
+    pp.set_defaults(func=cmd_paper)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if getattr(args, "duration", None) is not None and not args.duration > 0:
+        print("sim-harness: error: --duration must be > 0 seconds", file=sys.stderr)
+        return 2
+    return args.func(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
+

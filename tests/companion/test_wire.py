@@ -1,0 +1,773 @@
+"""Tests for companion.wire: round trips, every validation rule, and fuzzing."""
+
+from __future__ import annotations
+
+import math
+import struct
+import threading
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from companion import wire
+from companion.wire import (
+    ANY,
+    Cmd,
+    Command,
+    DropCounter,
+    EdgeStats,
+    FlightMode,
+    Frame,
+    Health,
+    HealthFlag,
+    Kind,
+    Mocap,
+    SeqCounter,
+    State,
+    TimeSyncRequest,
+    TimeSyncResponse,
+    WireError,
+    decode,
+    safe_decode,
+    seq_newer,
+)
+
+NOW = 1_767_225_600.0  # 2026-01-01T00:00:00Z on the swarm clock
+
+
+# --------------------------------------------------------------------------
+# Sample messages
+# --------------------------------------------------------------------------
+
+
+def make_state(**kw) -> State:
+    base = dict(sender=7, seq=42, send_time=NOW, k=1000, meas_time=NOW - 0.02, dim=3,
+                position=(1.5, -2.25, 3.0), velocity=(0.1, -0.2, 0.3),
+                mode=FlightMode.FORMATION, flags=HealthFlag.MOCAP_STALE | HealthFlag.BATTERY_LOW)
+    base.update(kw)
+    return State(**base)
+
+
+def make_mocap(**kw) -> Mocap:
+    base = dict(sender=7, seq=3, send_time=NOW, frame=Frame.ENU, meas_time=NOW - 0.005,
+                position=(0.5, 1.0, 1.25), quaternion=(math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)))
+    base.update(kw)
+    return Mocap(**base)
+
+
+def make_cmd(**kw) -> Cmd:
+    base = dict(sender=0, seq=9, send_time=NOW, command=Command.SET_FORMATION, target=0,
+                payload="name: vee\nspacing: 1.5  # größer")
+    base.update(kw)
+    return Cmd(**base)
+
+
+def make_edge(**kw) -> EdgeStats:
+    base = dict(neighbour=3, mean_ms=12.5, p95_ms=20.25, max_ms=41.0, tau_samples=2, loss=0.125,
+                active=True)
+    base.update(kw)
+    return EdgeStats(**base)
+
+
+def make_health(**kw) -> Health:
+    base = dict(sender=7, seq=100, send_time=NOW, mode=FlightMode.HOLD, flags=HealthFlag.NONE,
+                missed_deadlines=4, jitter_p99_ms=0.75, loop_rate_hz=50.0, clock_offset_s=-0.0015,
+                edges=(make_edge(), make_edge(neighbour=9, active=False, loss=1.0)))
+    base.update(kw)
+    return Health(**base)
+
+
+def make_ts_request(**kw) -> TimeSyncRequest:
+    base = dict(sender=7, seq=1, send_time=NOW, peer=0, t0=NOW)
+    base.update(kw)
+    return TimeSyncRequest(**base)
+
+
+def make_ts_response(**kw) -> TimeSyncResponse:
+    base = dict(sender=1, seq=1, send_time=NOW + 0.0002, peer=7, t0=NOW, t1=NOW + 0.0001,
+                t2=NOW + 0.0002)
+    base.update(kw)
+    return TimeSyncResponse(**base)
+
+
+SAMPLES = {
+    "state": make_state,
+    "mocap": make_mocap,
+    "cmd": make_cmd,
+    "health": make_health,
+    "timesync_request": make_ts_request,
+    "timesync_response": make_ts_response,
+}
+
+
+def patch(data: bytes, offset: int, fmt: str, value) -> bytes:
+    buf = bytearray(data)
+    struct.pack_into("<" + fmt, buf, offset, value)
+    return bytes(buf)
+
+
+def reason_of(data: bytes, kind=ANY, **kw) -> str:
+    with pytest.raises(WireError) as info:
+        decode(kind, data, **kw)
+    return info.value.reason
+
+
+# --------------------------------------------------------------------------
+# Layout
+# --------------------------------------------------------------------------
+
+
+def test_layout_sizes_match_documentation():
+    assert wire.HEADER.size == 18
+    assert wire.STATE_BODY.size == 68
+    assert wire.MOCAP_BODY.size == 65
+    assert wire.CMD_BODY.size == 21
+    assert wire.HEALTH_BODY.size == 20
+    assert wire.EDGE_ENTRY.size == 20
+    assert wire.TIMESYNC_BODY.size == 26
+
+
+def test_header_bytes_are_little_endian_at_documented_offsets():
+    data = make_state(sender=0x0102, seq=0x03040506).encode()
+    assert data[0:2] == b"CP"
+    assert data[2] == 1
+    assert data[3] == Kind.STATE
+    assert data[4:6] == b"\x02\x01"
+    assert data[6:10] == b"\x06\x05\x04\x03"
+    assert struct.unpack_from("<d", data, 10)[0] == NOW
+
+
+# --------------------------------------------------------------------------
+# Round trips
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", list(SAMPLES))
+def test_round_trip_preserves_every_field(name):
+    msg = SAMPLES[name]()
+    assert decode(ANY, msg.encode()) == msg
+
+
+@pytest.mark.parametrize("name", list(SAMPLES))
+def test_decode_with_matching_kind_id_and_now_accepts(name):
+    msg = SAMPLES[name]()
+    assert decode(msg.KIND, msg.encode(), expected_id=msg.sender, now=NOW) == msg
+
+
+def test_decode_accepts_message_class_as_kind():
+    msg = make_state()
+    assert decode(State, msg.encode()) == msg
+
+
+def test_state_round_trip_in_2d_with_zero_z():
+    msg = make_state(dim=2, position=(1.0, 2.0, 0.0), velocity=(0.5, 0.5, 0.0))
+    assert decode(Kind.STATE, msg.encode()) == msg
+
+
+def test_cmd_start_round_trips_epoch():
+    msg = make_cmd(command=Command.START, epoch=NOW + 5.0, payload="")
+    assert decode(Kind.CMD, msg.encode()).epoch == NOW + 5.0
+
+
+def test_cmd_without_epoch_sends_nan_and_decodes_to_none():
+    msg = make_cmd(command=Command.LAND, payload="")
+    data = msg.encode()
+    assert math.isnan(struct.unpack_from("<d", data, 21)[0])
+    assert decode(Kind.CMD, data).epoch is None
+
+
+def test_cmd_nan_epoch_argument_normalises_to_none():
+    assert make_cmd(command=Command.HOLD, epoch=float("nan"), payload="").epoch is None
+
+
+def test_cmd_takeoff_round_trips_height_argument():
+    msg = make_cmd(command=Command.TAKEOFF, arg=1.5, target=4, payload="")
+    out = decode(Kind.CMD, msg.encode())
+    assert (out.command, out.arg, out.target) == (Command.TAKEOFF, 1.5, 4)
+
+
+def test_cmd_max_payload_round_trips():
+    msg = make_cmd(payload="x" * wire.CMD_PAYLOAD_MAX)
+    assert decode(Kind.CMD, msg.encode()) == msg
+
+
+def test_health_without_edges_round_trips():
+    msg = make_health(edges=())
+    assert decode(Kind.HEALTH, msg.encode()) == msg
+
+
+def test_health_float32_fields_are_rounded_on_construction():
+    msg = make_health(jitter_p99_ms=0.1)
+    assert msg.jitter_p99_ms == struct.unpack("<f", struct.pack("<f", 0.1))[0]
+    assert decode(Kind.HEALTH, msg.encode()) == msg
+
+
+def test_decode_accepts_bytearray_and_memoryview():
+    data = make_state().encode()
+    assert decode(ANY, bytearray(data)) == decode(ANY, memoryview(data))
+
+
+def test_decoded_enums_are_enum_members():
+    out = decode(ANY, make_state().encode())
+    assert isinstance(out.mode, FlightMode) and isinstance(out.flags, HealthFlag)
+
+
+# --------------------------------------------------------------------------
+# Framing: short / size / magic / version / kind
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", list(SAMPLES))
+def test_truncated_message_is_rejected_as_short(name):
+    assert reason_of(SAMPLES[name]().encode()[:-1]) == "short"
+
+
+@pytest.mark.parametrize("n", [0, 1, 17])
+def test_input_shorter_than_header_is_rejected_as_short(n):
+    assert reason_of(make_state().encode()[:n]) == "short"
+
+
+@pytest.mark.parametrize("name", list(SAMPLES))
+def test_trailing_byte_is_rejected_as_size(name):
+    assert reason_of(SAMPLES[name]().encode() + b"\x00") == "size"
+
+
+def test_health_with_count_larger_than_entries_is_short():
+    data = make_health().encode()
+    assert reason_of(patch(data, 37, "B", 3)) == "short"
+
+
+def test_health_with_count_smaller_than_entries_is_size():
+    data = make_health().encode()
+    assert reason_of(patch(data, 37, "B", 1)) == "size"
+
+
+def test_cmd_payload_length_beyond_data_is_short():
+    data = make_cmd(payload="abc").encode()
+    assert reason_of(patch(data, 37, "H", 4)) == "short"
+
+
+def test_bad_magic_is_rejected():
+    data = b"XP" + make_state().encode()[2:]
+    assert reason_of(data) == "magic"
+
+
+def test_wrong_version_is_rejected():
+    assert reason_of(patch(make_state().encode(), 2, "B", 2)) == "version"
+
+
+@pytest.mark.parametrize("kind", [0, 7, 255])
+def test_unknown_kind_is_rejected(kind):
+    assert reason_of(patch(make_state().encode(), 3, "B", kind)) == "kind"
+
+
+def test_unexpected_kind_is_rejected():
+    assert reason_of(make_mocap().encode(), Kind.STATE) == "kind"
+
+
+def test_error_message_names_the_field():
+    with pytest.raises(WireError, match=r"STATE\.velocity\[1\]"):
+        decode(ANY, patch(make_state().encode(), 67, "d", math.nan))
+
+
+def test_wire_error_is_a_value_error():
+    assert issubclass(WireError, ValueError)
+
+
+# --------------------------------------------------------------------------
+# Non-finite values
+# --------------------------------------------------------------------------
+
+STATE_FLOAT_OFFSETS = {
+    "send_time": 10,
+    "meas_time": 26,
+    "position[0]": 35,
+    "position[1]": 43,
+    "position[2]": 51,
+    "velocity[0]": 59,
+    "velocity[1]": 67,
+    "velocity[2]": 75,
+}
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
+@pytest.mark.parametrize("field_name", list(STATE_FLOAT_OFFSETS))
+def test_state_nonfinite_float_is_rejected(field_name, bad):
+    data = patch(make_state().encode(), STATE_FLOAT_OFFSETS[field_name], "d", bad)
+    with pytest.raises(WireError, match=field_name.replace("[", r"\[").replace("]", r"\]")) as info:
+        decode(Kind.STATE, data)
+    assert info.value.reason == "nonfinite"
+
+
+MOCAP_FLOAT_OFFSETS = [19, 27, 35, 43, 51, 59, 67, 75]
+
+
+@pytest.mark.parametrize("offset", MOCAP_FLOAT_OFFSETS)
+def test_mocap_nan_float_is_rejected(offset):
+    assert reason_of(patch(make_mocap().encode(), offset, "d", math.nan)) == "nonfinite"
+
+
+@pytest.mark.parametrize("offset", [25, 29, 33], ids=["jitter", "rate", "clock_offset"])
+def test_health_nonfinite_tick_stat_is_rejected(offset):
+    assert reason_of(patch(make_health().encode(), offset, "f", math.inf)) == "nonfinite"
+
+
+@pytest.mark.parametrize("offset", [2, 6, 10, 15], ids=["mean", "p95", "max", "loss"])
+def test_health_nonfinite_edge_stat_is_rejected(offset):
+    assert reason_of(patch(make_health().encode(), 38 + offset, "f", math.nan)) == "nonfinite"
+
+
+@pytest.mark.parametrize("offset", [20, 28, 36], ids=["t0", "t1", "t2"])
+def test_timesync_response_nan_time_is_rejected(offset):
+    assert reason_of(patch(make_ts_response().encode(), offset, "d", math.nan)) == "nonfinite"
+
+
+def test_cmd_start_with_nan_epoch_is_rejected():
+    data = make_cmd(command=Command.START, epoch=NOW + 1, payload="").encode()
+    assert reason_of(patch(data, 21, "d", math.nan)) == "nonfinite"
+
+
+def test_cmd_infinite_epoch_is_rejected():
+    data = make_cmd(command=Command.LAND, payload="").encode()
+    assert reason_of(patch(data, 21, "d", math.inf)) == "nonfinite"
+
+
+def test_cmd_nan_arg_is_rejected():
+    data = make_cmd(command=Command.LAND, payload="").encode()
+    assert reason_of(patch(data, 29, "d", math.nan)) == "nonfinite"
+
+
+# --------------------------------------------------------------------------
+# Ranges and enums
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("offset", "fmt", "value"),
+    [
+        (35, "d", 1.0e4 + 1.0),  # position x
+        (51, "d", -2.0e4),  # position z
+        (59, "d", 100.5),  # velocity x
+        (75, "d", -101.0),  # velocity z
+        (18, "q", -1),  # k
+        (26, "d", 0.0),  # meas_time not positive
+        (10, "d", -5.0),  # send_time not positive
+        (26, "d", 1.0e11),  # meas_time implausibly far out
+        (34, "B", 4),  # dim
+        (34, "B", 1),  # dim
+        (83, "B", 200),  # mode
+        (84, "H", 0x0100),  # reserved flag bit
+    ],
+    ids=["pos_x", "pos_z", "vel_x", "vel_z", "k", "meas_time_zero", "send_time_negative",
+         "meas_time_huge", "dim4", "dim1", "mode", "flags_reserved"],
+)
+def test_state_out_of_range_is_rejected(offset, fmt, value):
+    assert reason_of(patch(make_state().encode(), offset, fmt, value)) == "range"
+
+
+def test_state_position_at_limit_is_accepted():
+    msg = make_state(position=(1.0e4, -1.0e4, 0.0), velocity=(100.0, -100.0, 0.0))
+    assert decode(ANY, msg.encode()) == msg
+
+
+def test_state_2d_with_nonzero_z_is_rejected():
+    data = make_state(dim=3, position=(1.0, 2.0, 0.5), velocity=(0, 0, 0)).encode()
+    assert reason_of(patch(data, 34, "B", 2)) == "range"
+
+
+def test_mocap_unknown_frame_is_rejected():
+    assert reason_of(patch(make_mocap().encode(), 18, "B", 3)) == "range"
+
+
+def test_mocap_position_out_of_range_is_rejected():
+    assert reason_of(patch(make_mocap().encode(), 27, "d", 1.0e5)) == "range"
+
+
+@pytest.mark.parametrize("value", [0, 8, 255])
+def test_cmd_unknown_command_is_rejected(value):
+    assert reason_of(patch(make_cmd().encode(), 18, "B", value)) == "range"
+
+
+def test_cmd_epoch_on_non_start_command_is_rejected():
+    data = make_cmd(command=Command.LAND, payload="").encode()
+    assert reason_of(patch(data, 21, "d", NOW)) == "range"
+
+
+def test_cmd_takeoff_with_non_positive_height_is_rejected():
+    data = make_cmd(command=Command.TAKEOFF, arg=1.0, payload="").encode()
+    assert reason_of(patch(data, 29, "d", 0.0)) == "range"
+
+
+def test_cmd_declared_payload_over_limit_is_rejected():
+    data = make_cmd(command=Command.HOLD, payload="").encode()
+    data = patch(data, 37, "H", wire.CMD_PAYLOAD_MAX + 1) + b"x" * (wire.CMD_PAYLOAD_MAX + 1)
+    assert reason_of(data) == "range"
+
+
+def test_cmd_set_formation_without_payload_is_rejected():
+    data = make_cmd(command=Command.HOLD, payload="").encode()
+    assert reason_of(patch(data, 18, "B", Command.SET_FORMATION)) == "range"
+
+
+def test_health_loss_above_one_is_rejected():
+    assert reason_of(patch(make_health().encode(), 38 + 15, "f", 1.5)) == "range"
+
+
+def test_health_edge_active_other_than_zero_or_one_is_rejected():
+    assert reason_of(patch(make_health().encode(), 38 + 19, "B", 2)) == "range"
+
+
+def test_health_negative_jitter_is_rejected():
+    assert reason_of(patch(make_health().encode(), 25, "f", -1.0)) == "range"
+
+
+def test_health_unknown_mode_is_rejected():
+    assert reason_of(patch(make_health().encode(), 18, "B", 99)) == "range"
+
+
+def test_health_edge_to_self_is_rejected():
+    msg = make_health(edges=(make_edge(neighbour=7),))
+    with pytest.raises(WireError) as info:
+        msg.encode()
+    assert info.value.reason == "range"
+
+
+def test_health_duplicate_neighbour_is_rejected():
+    data = make_health().encode()
+    assert reason_of(patch(data, 38 + 20, "H", 3)) == "range"
+
+
+def test_timesync_request_with_nonzero_t1_is_rejected():
+    assert reason_of(patch(make_ts_request().encode(), 28, "d", NOW)) == "range"
+
+
+def test_timesync_response_with_t2_before_t1_is_rejected():
+    assert reason_of(patch(make_ts_response().encode(), 36, "d", NOW)) == "range"
+
+
+# --------------------------------------------------------------------------
+# Sender id, quaternion, future, utf-8
+# --------------------------------------------------------------------------
+
+
+def test_sender_id_mismatch_is_rejected():
+    assert reason_of(make_state(sender=7).encode(), expected_id=8) == "id_mismatch"
+
+
+@pytest.mark.parametrize("q", [(1.0, 0.0, 0.0, 0.05), (0.5, 0.5, 0.5, 0.49), (0, 0, 0, 0)])
+def test_non_unit_quaternion_is_rejected(q):
+    data = make_mocap().encode()
+    for i, c in enumerate(q):
+        data = patch(data, 51 + 8 * i, "d", c)
+    assert reason_of(data) == "quaternion"
+
+
+def test_nearly_unit_quaternion_within_tolerance_is_accepted():
+    msg = make_mocap(quaternion=(1.0005, 0.0, 0.0, 0.0))
+    assert decode(ANY, msg.encode()) == msg
+
+
+def test_future_measurement_time_is_rejected():
+    data = make_state(send_time=NOW, meas_time=NOW + 0.6).encode()
+    assert reason_of(data, now=NOW) == "future"
+
+
+def test_future_send_time_is_rejected():
+    data = make_health(send_time=NOW + 1.0).encode()
+    assert reason_of(data, now=NOW) == "future"
+
+
+def test_future_mocap_time_is_rejected():
+    data = make_mocap(meas_time=NOW + 0.51).encode()
+    assert reason_of(data, now=NOW) == "future"
+
+
+def test_stamp_within_future_tolerance_is_accepted():
+    msg = make_state(send_time=NOW + 0.4, meas_time=NOW + 0.4)
+    assert decode(ANY, msg.encode(), now=NOW) == msg
+
+
+def test_future_tolerance_is_configurable():
+    data = make_state(send_time=NOW + 0.2, meas_time=NOW + 0.2).encode()
+    assert reason_of(data, now=NOW, future_tolerance=0.1) == "future"
+
+
+def test_future_check_is_skipped_without_now():
+    msg = make_state(send_time=NOW + 100.0, meas_time=NOW + 100.0)
+    assert decode(ANY, msg.encode()) == msg
+
+
+def test_cmd_start_epoch_in_the_future_is_not_a_future_stamp():
+    msg = make_cmd(command=Command.START, epoch=NOW + 30.0, payload="")
+    assert decode(ANY, msg.encode(), now=NOW) == msg
+
+
+def test_timesync_is_exempt_from_future_check():
+    msg = make_ts_response(send_time=NOW + 10.0, t1=NOW + 10.0, t2=NOW + 10.0)
+    assert decode(ANY, msg.encode(), now=NOW) == msg
+
+
+def test_invalid_utf8_payload_is_rejected():
+    data = make_cmd(payload="ab").encode()
+    assert reason_of(data[:-2] + b"\xc3\x28") == "utf8"
+
+
+def test_encode_rejects_unencodable_payload():
+    with pytest.raises(WireError) as info:
+        make_cmd(payload="\ud800").encode()
+    assert info.value.reason == "utf8"
+
+
+def test_encode_rejects_payload_over_limit_in_utf8_bytes():
+    with pytest.raises(WireError) as info:
+        make_cmd(payload="ü" * 513).encode()  # 1026 bytes
+    assert info.value.reason == "range"
+
+
+# --------------------------------------------------------------------------
+# Encoder-side validation
+# --------------------------------------------------------------------------
+
+
+def test_encode_rejects_nan_position():
+    with pytest.raises(WireError) as info:
+        make_state(position=(math.nan, 0.0, 0.0)).encode()
+    assert info.value.reason == "nonfinite"
+
+
+def test_encode_rejects_sender_out_of_u16():
+    with pytest.raises(WireError) as info:
+        make_state(sender=70_000).encode()
+    assert info.value.reason == "range"
+
+
+def test_encode_rejects_non_unit_quaternion():
+    with pytest.raises(WireError) as info:
+        make_mocap(quaternion=(1.0, 1.0, 0.0, 0.0)).encode()
+    assert info.value.reason == "quaternion"
+
+
+def test_encode_rejects_unknown_mode():
+    with pytest.raises(WireError) as info:
+        make_state(mode=42).encode()
+    assert info.value.reason == "range"
+
+
+def test_encode_rejects_float32_overflow_in_health():
+    with pytest.raises(WireError) as info:
+        make_health(clock_offset_s=1e39).encode()
+    assert info.value.reason == "range"
+
+
+# --------------------------------------------------------------------------
+# safe_decode, DropCounter, helpers
+# --------------------------------------------------------------------------
+
+
+def test_safe_decode_returns_message_and_no_reason_on_success():
+    msg = make_state()
+    assert safe_decode(ANY, msg.encode()) == (msg, None)
+
+
+def test_safe_decode_returns_reason_on_failure():
+    assert safe_decode(ANY, b"CP") == (None, "short")
+
+
+def test_safe_decode_records_drops_by_reason():
+    drops = DropCounter()
+    safe_decode(ANY, b"", drops=drops)
+    safe_decode(ANY, b"", drops=drops)
+    safe_decode(Kind.STATE, make_mocap().encode(), drops=drops)
+    safe_decode(ANY, make_state().encode(), drops=drops)
+    assert drops.as_dict() == {"short": 2, "kind": 1}
+
+
+def test_safe_decode_reports_non_bytes_input_as_type():
+    assert safe_decode(ANY, 12345) == (None, "type")  # type: ignore[arg-type]
+
+
+def test_drop_counter_is_thread_safe():
+    drops = DropCounter()
+
+    def work():
+        for _ in range(2000):
+            drops.record("short")
+
+    threads = [threading.Thread(target=work) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert drops.as_dict() == {"short": 16000}
+
+
+def test_drop_counter_as_dict_is_a_snapshot():
+    drops = DropCounter()
+    drops.record("magic")
+    snap = drops.as_dict()
+    drops.record("magic")
+    assert snap == {"magic": 1} and drops.get("magic") == 2 and drops.total == 2
+
+
+def test_drop_counter_reset_returns_and_clears():
+    drops = DropCounter()
+    drops.record("range", 3)
+    assert drops.reset() == {"range": 3} and drops.as_dict() == {}
+
+
+def test_seq_counter_is_per_kind_and_wraps():
+    seq = SeqCounter()
+    assert [seq.next(Kind.STATE), seq.next(Kind.STATE), seq.next(Kind.HEALTH)] == [0, 1, 0]
+    seq._next[Kind.MOCAP] = 0xFFFF_FFFF
+    assert [seq.next(Kind.MOCAP), seq.next(Kind.MOCAP)] == [0xFFFF_FFFF, 0]
+
+
+def test_seq_newer_handles_wraparound():
+    assert seq_newer(1, 0) and seq_newer(0, 0xFFFF_FFFF) and not seq_newer(5, 5) and not seq_newer(0, 1)
+
+
+def test_cmd_addressed_to_target_or_broadcast():
+    assert make_cmd(target=0).addressed_to(5) and make_cmd(target=5).addressed_to(5)
+    assert not make_cmd(target=4).addressed_to(5)
+
+
+def test_timesync_offset_and_delay():
+    resp = make_ts_response(t0=100.0, t1=110.05, t2=110.06, send_time=110.06)
+    offset, delay = resp.offset_and_delay(100.11)
+    assert offset == pytest.approx(10.0) and delay == pytest.approx(0.1)
+
+
+# --------------------------------------------------------------------------
+# Hypothesis: fuzzing and generated round trips
+# --------------------------------------------------------------------------
+
+FUZZ = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+VALID_BYTES = [f().encode() for f in SAMPLES.values()]
+
+
+def _decode_only_raises_wire_error(data: bytes) -> None:
+    try:
+        decode(ANY, data, now=NOW)
+    except WireError as exc:
+        assert exc.reason in wire.REASONS
+
+
+@FUZZ
+@given(st.binary(max_size=2048))
+def test_fuzz_arbitrary_bytes_never_raise_from_safe_decode(data):
+    msg, reason = safe_decode(ANY, data, now=NOW)
+    assert (msg is None) != (reason is None)
+    _decode_only_raises_wire_error(data)
+
+
+@FUZZ
+@given(st.integers(1, 6), st.binary(max_size=600))
+def test_fuzz_valid_header_with_arbitrary_body_never_raises(kind, body):
+    data = wire.HEADER.pack(b"CP", 1, kind, 7, 0, NOW) + body
+    safe_decode(ANY, data, now=NOW)
+    _decode_only_raises_wire_error(data)
+
+
+@FUZZ
+@given(st.sampled_from(VALID_BYTES), st.data())
+def test_fuzz_bit_flipped_valid_messages_never_raise(valid, draw):
+    buf = bytearray(valid)
+    for bit in draw.draw(st.lists(st.integers(0, len(buf) * 8 - 1), min_size=1, max_size=8)):
+        buf[bit // 8] ^= 1 << (bit % 8)
+    safe_decode(ANY, bytes(buf), now=NOW)
+    _decode_only_raises_wire_error(bytes(buf))
+
+
+@FUZZ
+@given(st.sampled_from(VALID_BYTES), st.data())
+def test_fuzz_truncated_valid_messages_are_rejected(valid, draw):
+    cut = draw.draw(st.integers(0, len(valid) - 1))
+    msg, reason = safe_decode(ANY, valid[:cut])
+    assert msg is None and reason == "short"
+
+
+@FUZZ
+@given(st.sampled_from(VALID_BYTES), st.binary(min_size=1, max_size=64))
+def test_fuzz_extended_valid_messages_never_raise(valid, extra):
+    msg, reason = safe_decode(ANY, valid + extra)
+    assert msg is None and reason is not None
+
+
+times = st.floats(1.0, wire.TIME_LIMIT_S)
+sender_ids = st.integers(0, 0xFFFF)
+seqs = st.integers(0, 0xFFFF_FFFF)
+modes = st.sampled_from(FlightMode)
+flags = st.integers(0, 0xFF).map(HealthFlag)
+pos = st.floats(-1.0e4, 1.0e4)
+vel = st.floats(-100.0, 100.0)
+
+
+@st.composite
+def states(draw):
+    dim = draw(st.sampled_from([2, 3]))
+    p = [draw(pos), draw(pos), draw(pos) if dim == 3 else 0.0]
+    v = [draw(vel), draw(vel), draw(vel) if dim == 3 else 0.0]
+    return State(sender=draw(sender_ids), seq=draw(seqs), send_time=draw(times),
+                 k=draw(st.integers(0, 2**63 - 1)), meas_time=draw(times), dim=dim,
+                 position=tuple(p), velocity=tuple(v), mode=draw(modes), flags=draw(flags))
+
+
+@st.composite
+def mocaps(draw):
+    raw = draw(st.tuples(*[st.floats(-1.0, 1.0)] * 4).filter(lambda q: sum(c * c for c in q) > 1e-3))
+    n = math.sqrt(sum(c * c for c in raw))
+    return Mocap(sender=draw(sender_ids), seq=draw(seqs), send_time=draw(times),
+                 frame=draw(st.sampled_from(Frame)), meas_time=draw(times),
+                 position=(draw(pos), draw(pos), draw(pos)), quaternion=tuple(c / n for c in raw))
+
+
+@st.composite
+def cmds(draw):
+    command = draw(st.sampled_from(Command))
+    epoch = draw(times) if command == Command.START else None
+    arg = draw(st.floats(1e-3, 1.0e4)) if command == Command.TAKEOFF else draw(st.floats(-1e4, 1e4))
+    min_size = 1 if command == Command.SET_FORMATION else 0
+    payload = draw(st.text(min_size=min_size, max_size=200))
+    return Cmd(sender=draw(sender_ids), seq=draw(seqs), send_time=draw(times), command=command,
+               target=draw(sender_ids), epoch=epoch, arg=arg, payload=payload)
+
+
+f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
+
+
+@st.composite
+def healths(draw):
+    sender = draw(sender_ids)
+    nbrs = draw(st.lists(sender_ids.filter(lambda i: i != sender), unique=True, max_size=12))
+    edges = tuple(
+        EdgeStats(neighbour=n, mean_ms=draw(st.floats(-1e6, 1e6, width=32)),
+                  p95_ms=draw(st.floats(-1e6, 1e6, width=32)),
+                  max_ms=draw(st.floats(-1e6, 1e6, width=32)), tau_samples=draw(st.integers(0, 255)),
+                  loss=draw(st.floats(0.0, 1.0, width=32)), active=draw(st.booleans()))
+        for n in nbrs
+    )
+    return Health(sender=sender, seq=draw(seqs), send_time=draw(times), mode=draw(modes),
+                  flags=draw(flags), missed_deadlines=draw(seqs),
+                  jitter_p99_ms=draw(st.floats(0.0, 1e6, width=32)),
+                  loop_rate_hz=draw(st.floats(0.0, 1e4, width=32)), clock_offset_s=draw(f32),
+                  edges=edges)
+
+
+@st.composite
+def timesyncs(draw):
+    if draw(st.booleans()):
+        return TimeSyncRequest(sender=draw(sender_ids), seq=draw(seqs), send_time=draw(times),
+                               peer=draw(sender_ids), t0=draw(times))
+    t1 = draw(times)
+    t2 = draw(st.floats(t1, wire.TIME_LIMIT_S))
+    return TimeSyncResponse(sender=draw(sender_ids), seq=draw(seqs), send_time=draw(times),
+                            peer=draw(sender_ids), t0=draw(times), t1=t1, t2=t2)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.one_of(states(), mocaps(), cmds(), healths(), timesyncs()))
+def test_generated_valid_messages_round_trip(msg):
+    data = msg.encode()
+    assert decode(msg.KIND, data, expected_id=msg.sender) == msg
+    assert decode(ANY, data).encode() == data
