@@ -460,8 +460,9 @@ class State(_Base):
 
 @dataclass(frozen=True, kw_only=True)
 class Mocap(_Base):
-    """A motion-capture sample of one rigid body (the drone ``sender`` refers
-    to, or the id the ground station relays it for).
+    """A motion-capture sample of one rigid body. ``sender`` is the id of the
+    drone the body belongs to (the id in the zenoh key), even when the ground
+    station relays it.
 
     ``quaternion`` is (w, x, y, z), Hamilton convention, rotating body-frame
     vectors into ``frame``; it must be unit length within 1e-3.

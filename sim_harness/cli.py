@@ -58,9 +58,9 @@ def run_one(cfg: SwarmConfig, out: Path, *, figures: bool = True, show_progress:
     return write_all(res, out, figures=figures)
 
 
-def format_summary(s: dict) -> str:
+def format_summary(s: dict, label: str | None = None) -> str:
     lines = [
-        f"{s['scenario']}: {s['agents']} agents, {s['plant']} plant, {s['sampling']} formation sampling, "
+        f"{label or s['scenario']}: {s['agents']} agents, {s['plant']} plant, {s['sampling']} formation sampling, "
         f"{s['steps']} samples of T = {s['T']:g} s",
         f"  formation error Df: initial {s['formation_error_initial']:.4g}, final {s['formation_error_final']:.3g}, "
         f"max over the last 10 s {s['formation_error_max_last_10s']:.3g}",

@@ -234,9 +234,13 @@ def numeric_verdict(schedule: Schedule, tau: np.ndarray, tau_max: int, gains: Ga
         notes.append("k11 = 0: eps converges to a common offset; rho is taken on the quotient by that direction")
 
     dwell = min(length for _, length in schedule.segments)
-    blocks = [reduce(np.linalg.matrix_power(gam[g], dwell)) for g in used]
-    lo, hi, count = _jsr_bounds(blocks, jsr_max_len)
-    lo_step, hi_step = lo ** (1 / dwell), hi ** (1 / dwell)
+    if len(used) == 1:  # one graph: the joint spectral radius is its spectral radius
+        dwell, count = 1, 1
+        lo_step = hi_step = spectral_radius(reduce(gam[used[0]]))
+    else:
+        blocks = [reduce(np.linalg.matrix_power(gam[g], dwell)) for g in used]
+        lo, hi, count = _jsr_bounds(blocks, jsr_max_len)
+        lo_step, hi_step = lo ** (1 / dwell), hi ** (1 / dwell)
     return NumericVerdict(
         stable=bool(rho < 1.0), period=period, rho_period=rho, rate_per_step=rate, settling_time_s=settle,
         quotient=basis is not None, jsr_lower=lo_step, jsr_upper=hi_step, dwell=dwell, jsr_products=count,

@@ -1,0 +1,53 @@
+# The paper's flight experiment 1 (Section 5.3.1): four quadrotors, switching
+# topology only, the Section 4 gains and circle, 20 Hz, height held at 1.2 m,
+# yaw 0. Delays are measured by the daemon from message timestamps; tau_max
+# bounds what is accepted (Remark 4). In simulation no delay is injected.
+swarm: exp1
+T: 0.05
+axes: 2
+gains: {k11: -5.0, k12: -1.0, k21: 0.2, k22: 0.4}
+
+agents:   # x_i(0) = [p_x, v_x, p_y, v_y] of experiment 1
+  - {id: 1, name: uav1, initial: {p: [-0.18, -1.26], v: [0.89, 0.39]}}
+  - {id: 2, name: uav2, initial: {p: [0.79, -0.30], v: [0.17, 0.41]}}
+  - {id: 3, name: uav3, initial: {p: [0.12, 1.15], v: [-0.73, -0.33]}}
+  - {id: 4, name: uav4, initial: {p: [-0.90, -0.06], v: [0.04, 0.70]}}
+
+formation: {type: circle, radius: 1.0, omega: 3.14, sampling: exact}
+
+topology:
+  graphs:
+    G1: {edges: [[2, 1], [3, 2], [4, 3], [1, 4]]}
+    G2: {edges: [[1, 2], [2, 3], [3, 4]], undirected: true}
+    G3: {edges: [[2, 1], [3, 1], [4, 1]]}
+    G4: {edges: [[1, 2], [3, 4]], undirected: true}
+  schedule:
+    - {graph: G1, duration: 2.5}
+    - {graph: G2, duration: 2.5}
+    - {graph: G3, duration: 2.5}
+    - {graph: G4, duration: 2.5}
+
+delays:
+  tau_max: 3          # 150 ms at T = 0.05 s
+  default_tau: 0
+
+safety:
+  max_velocity: 3.5
+  max_acceleration: 10.5
+  geofence: {min: [-2.5, -2.5, 0.0], max: [2.5, 2.5, 2.5]}
+
+transport:
+  mode: peer
+  listen: ["tcp/0.0.0.0:7447"]
+  connect: ["tcp/192.168.1.100:7447"]   # the ground station's router
+
+vehicle:
+  driver: mavsdk
+  connection: "serial:///dev/serial0:921600"   # the Pi's UART to the flight controller
+  instance_ports: false
+  takeoff_altitude: 1.2
+  setpoint_mode: velocity_acceleration
+
+mocap: {driver: zenoh, frame: optitrack_yup, rate_hz: 20}
+
+sim: {duration: 40.0, plant: realistic}

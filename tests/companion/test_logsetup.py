@@ -1,0 +1,133 @@
+"""Tests for companion.logsetup: journald and plain stderr formats."""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import tempfile
+from collections.abc import Iterator
+
+import pytest
+
+from companion.logsetup import setup_logging, syslog_priority
+
+PLAIN = re.compile(r"^\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z (?P<level>[A-Z]+) (?P<tag>\S+): (?P<msg>.*)$")
+
+
+@pytest.fixture(autouse=True)
+def restore_root_logger() -> Iterator[None]:
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    for h in list(root.handlers):
+        if h not in handlers:
+            root.removeHandler(h)
+    root.setLevel(level)
+
+
+@pytest.fixture
+def journal(monkeypatch):
+    monkeypatch.setenv("JOURNAL_STREAM", "8:12345")
+
+
+@pytest.fixture
+def no_journal(monkeypatch):
+    monkeypatch.delenv("JOURNAL_STREAM", raising=False)
+
+
+def stderr_lines(capsys) -> list[str]:
+    return capsys.readouterr().err.splitlines()
+
+
+def test_plain_form_has_utc_timestamp_level_and_agent_tag(no_journal, capsys):
+    setup_logging("info", agent_id=3)
+    logging.getLogger("companion").info("hello %s", "swarm")
+    (line,) = stderr_lines(capsys)
+    m = PLAIN.match(line)
+    assert m and m.group("level", "tag", "msg") == ("INFO", "companion[3]", "hello swarm")
+
+
+def test_plain_form_without_agent_id_has_bare_tag(no_journal, capsys):
+    setup_logging("info", agent_id=None)
+    logging.getLogger("companion").warning("ground station")
+    (line,) = stderr_lines(capsys)
+    assert line.endswith(" WARNING companion: ground station")
+
+
+def test_journal_form_has_priority_prefix_and_no_timestamp(journal, capsys):
+    setup_logging("info", agent_id=3)
+    logging.getLogger("companion").info("hello")
+    assert stderr_lines(capsys) == ["<6>companion[3]: hello"]
+
+
+@pytest.mark.parametrize(
+    ("method", "prefix"),
+    [("debug", "<7>"), ("info", "<6>"), ("warning", "<4>"), ("error", "<3>"), ("critical", "<2>")],
+)
+def test_journal_priority_matches_level(journal, capsys, method, prefix):
+    setup_logging("debug", agent_id=1)
+    getattr(logging.getLogger("companion"), method)("x")
+    assert stderr_lines(capsys) == [f"{prefix}companion[1]: x"]
+
+
+def test_journal_form_prefixes_every_traceback_line(journal, capsys):
+    setup_logging("info", agent_id=2)
+    try:
+        raise RuntimeError("boom")
+    except RuntimeError:
+        logging.getLogger("companion").exception("tick failed")
+    lines = stderr_lines(capsys)
+    assert lines[0] == "<3>companion[2]: tick failed"
+    assert len(lines) > 2 and all(line.startswith("<3>") for line in lines)
+    assert lines[-1] == "<3>RuntimeError: boom"
+
+
+def test_module_logger_name_is_the_tag(journal, capsys):
+    setup_logging("info", agent_id=4)
+    logging.getLogger("companion.wire").info("drop")
+    assert stderr_lines(capsys) == ["<6>companion.wire[4]: drop"]
+
+
+def test_messages_below_level_are_suppressed(no_journal, capsys):
+    setup_logging("warning", agent_id=1)
+    logging.getLogger("companion").info("quiet")
+    assert stderr_lines(capsys) == []
+
+
+def test_repeated_setup_replaces_its_handler(journal, capsys):
+    setup_logging("info", agent_id=1)
+    setup_logging("info", agent_id=2)
+    logging.getLogger("companion").info("once")
+    assert stderr_lines(capsys) == ["<6>companion[2]: once"]
+
+
+def test_unknown_level_is_rejected():
+    with pytest.raises(ValueError):
+        setup_logging("loud", agent_id=None)
+
+
+def test_level_name_is_case_insensitive_and_accepts_warn(no_journal):
+    setup_logging("WARN", agent_id=None)
+    assert logging.getLogger().level == logging.WARNING
+
+
+def test_journal_stream_naming_another_file_falls_back_to_plain():
+    with tempfile.TemporaryFile("w+") as f:
+        setup_logging("info", agent_id=1, stream=f, environ={"JOURNAL_STREAM": "1:1"})
+        logging.getLogger("companion").info("redirected")
+        f.seek(0)
+        assert PLAIN.match(f.read().rstrip("\n"))
+
+
+def test_journal_stream_matching_the_fd_uses_journal_form():
+    with tempfile.TemporaryFile("w+") as f:
+        st = os.fstat(f.fileno())
+        setup_logging("info", agent_id=1, stream=f, environ={"JOURNAL_STREAM": f"{st.st_dev}:{st.st_ino}"})
+        logging.getLogger("companion").info("journal")
+        f.seek(0)
+        assert f.read() == "<6>companion[1]: journal\n"
+
+
+def test_syslog_priority_for_custom_level_rounds_down_to_known_level():
+    assert syslog_priority(logging.INFO + 5) == 6 and syslog_priority(5) == 7
