@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from sim_harness.plants import MultirotorParams
 
@@ -301,11 +301,6 @@ class SwarmConfig(Strict):
     logging: LoggingConfig = LoggingConfig()
     sim: SimConfig = SimConfig()
 
-    @field_validator("agents")
-    @classmethod
-    def _sorted(cls, agents: list[AgentConfig]) -> list[AgentConfig]:
-        return sorted(agents, key=lambda a: a.id)
-
     @property
     def n(self) -> int:
         return len(self.agents)
@@ -319,13 +314,13 @@ def _cross_check(cfg: SwarmConfig) -> list[tuple[tuple, str]]:
     errs: list[tuple[tuple, str]] = []
     n, d = cfg.n, cfg.axes
     ids = [a.id for a in cfg.agents]
-    if ids != list(range(1, n + 1)):
+    if sorted(ids) != list(range(1, n + 1)):
         errs.append((("agents",), f"agent ids must be 1..{n} without gaps or repeats, got {ids}"))
-    for a in cfg.agents:
+    for m, a in enumerate(cfg.agents):
         if a.initial is not None:
             for part in ("p", "v"):
                 if len(getattr(a.initial, part)) != d:
-                    errs.append((("agents", ids.index(a.id), "initial", part),
+                    errs.append((("agents", m, "initial", part),
                                  f"expected {d} values (axes: {d}), got {len(getattr(a.initial, part))}"))
     errs += _check_formation(cfg.formation, n, d, ("formation",))
     topo = cfg.topology

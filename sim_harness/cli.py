@@ -64,6 +64,7 @@ def format_summary(s: dict, label: str | None = None) -> str:
         f"{s['steps']} samples of T = {s['T']:g} s",
         f"  formation error Df: initial {s['formation_error_initial']:.4g}, final {s['formation_error_final']:.3g}, "
         f"max over the last 10 s {s['formation_error_max_last_10s']:.3g}",
+        f"  error about the common reference h_R (Definition 2): final {s['formation_error_relative_final']:.3g}",
         f"  feasibility defect of h (10): {s['feasibility_defect_max']:.3g} m",
     ]
     if "velocity_amplitude_agent1" in s:

@@ -31,6 +31,8 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from companion.core.protocol import double_integrator_step
+
 __all__ = [
     "GRAVITY",
     "DoubleIntegrator",
@@ -76,7 +78,7 @@ class DoubleIntegrator:
         u = np.asarray(u, dtype=float)
         if v.shape != p.shape or u.shape != p.shape:
             raise ValueError(f"p, v and u must share one shape, got {p.shape}, {v.shape}, {u.shape}")
-        return p + self.T * v, v + self.T * u
+        return double_integrator_step(p, v, u, self.T)
 
 
 # --------------------------------------------------------------------------

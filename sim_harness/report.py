@@ -40,6 +40,8 @@ def summary(res: SimResult) -> dict:
         "formation_error_final": float(res.Df[-1]),
         "formation_error_max_last_10s": float(res.Df[last:].max()),
         "formation_error_mean_last_10s": float(res.Df[last:].mean()),
+        "formation_error_relative_final": float(res.Df_rel[-1]),
+        "formation_error_relative_max_last_10s": float(res.Df_rel[last:].max()),
         "feasibility_defect_max": defect,
     }
     if res.v is not None and res.u is not None:

@@ -15,10 +15,10 @@ from typing import Callable
 import numpy as np
 
 from companion.core.formation import sample
-from companion.core.protocol import EdgeSet, ErrorHistory, double_integrator_step, protocol_input
+from companion.core.protocol import EdgeSet, ErrorHistory, protocol_input
 from companion.scenario import Scenario
 
-from .plants import Multirotor, MultirotorParams
+from .plants import DoubleIntegrator, Multirotor, MultirotorParams
 
 CHUNK = 256  # samples of h computed at once
 
@@ -37,6 +37,7 @@ class SimResult:
     hp: np.ndarray | None
     hv: np.ndarray | None
     Df: np.ndarray
+    Df_rel: np.ndarray
     graph: np.ndarray
     dropped_edges: list[tuple[int, int, int]] = field(default_factory=list)
 
@@ -57,14 +58,14 @@ def simulate(sc: Scenario, steps: int, *, plant: str = "ideal", params: Multirot
     """
     n, d, T = sc.n, sc.dim, sc.T
     edge_sets = [EdgeSet.from_adjacency(g.A, sc.tau, sc.tau_max) for g in sc.schedule.graphs]
-    dropped = sorted({(i + 1, j + 1, int(sc.tau[i, j])) for g in sc.schedule.graphs
+    dropped = sorted({(int(i) + 1, int(j) + 1, int(sc.tau[i, j])) for g in sc.schedule.graphs
                       for i, j in zip(*np.nonzero(g.A)) if sc.tau[i, j] > sc.tau_max})
     graph_of_k = sc.schedule.graph_index(np.arange(steps))
     rng = np.random.default_rng(seed)
 
     if plant == "ideal":
         p, v = sc.p0.copy(), sc.v0.copy()
-        vehicle = None
+        vehicle, ideal = None, DoubleIntegrator(T)
     elif plant == "realistic":
         vehicle = Multirotor(params or MultirotorParams(), T=T, n_agents=n, dim=d)
         vehicle.reset(sc.p0, sc.v0)
@@ -79,6 +80,7 @@ def simulate(sc: Scenario, steps: int, *, plant: str = "ideal", params: Multirot
     HP = np.empty(shape) if record else None
     HV = np.empty(shape) if record else None
     Df = np.empty(steps + 1)
+    Df_rel = np.empty(steps + 1)
 
     hs = sample(sc.formation, np.arange(0, min(CHUNK, steps) + 2), T, exact=sc.exact)
     c0 = 0
@@ -92,8 +94,7 @@ def simulate(sc: Scenario, steps: int, *, plant: str = "ideal", params: Multirot
             if progress:
                 progress(k)
         j = k - c0
-        true_eps = np.stack([p - hs.hp[j], v - hs.hv[j]], axis=1)
-        Df[k] = np.sqrt(np.sum(true_eps * true_eps))
+        Df[k], Df_rel[k] = _errors(np.stack([p - hs.hp[j], v - hs.hv[j]], axis=1))
         if record:
             P[k], V[k], HP[k], HV[k] = p, v, hs.hp[j], hs.hv[j]
         e = edge_sets[graph_of_k[k]]
@@ -103,7 +104,7 @@ def simulate(sc: Scenario, steps: int, *, plant: str = "ideal", params: Multirot
         if record:
             U[k] = u
         if vehicle is None:
-            p, v = double_integrator_step(p, v, u, T)
+            p, v = ideal.step(p, v, u)
             meas_p, meas_v = p, v
         else:
             v_sp = meas_v + T * u  # velocity the double integrator would reach at k+1
@@ -114,13 +115,19 @@ def simulate(sc: Scenario, steps: int, *, plant: str = "ideal", params: Multirot
             meas_p, meas_v = vehicle.measure(rng)
         hist.push(np.stack([meas_p - hs.hp[j + 1], meas_v - hs.hv[j + 1]], axis=1))
     j = steps - c0
-    true_eps = np.stack([p - hs.hp[j], v - hs.hv[j]], axis=1)
-    Df[steps] = np.sqrt(np.sum(true_eps * true_eps))
+    Df[steps], Df_rel[steps] = _errors(np.stack([p - hs.hp[j], v - hs.hv[j]], axis=1))
     if record:
         P[steps], V[steps], HP[steps], HV[steps] = p, v, hs.hp[j], hs.hv[j]
     if progress:
         progress(steps)
-    return SimResult(sc, plant, steps, P, V, U, HP, HV, Df, graph_of_k, dropped)
+    return SimResult(sc, plant, steps, P, V, U, HP, HV, Df, Df_rel, graph_of_k, dropped)
+
+
+def _errors(eps: np.ndarray) -> tuple[float, float]:
+    """Df (20) and the error about the common reference, ||eps - mean_i eps_i||_2:
+    the part Definition 2 asks to vanish when h_R(k) is not zero (k11 = 0)."""
+    rel = eps - eps.mean(axis=0)
+    return float(np.sqrt(np.sum(eps * eps))), float(np.sqrt(np.sum(rel * rel)))
 
 
 def _clamp_norm(x: np.ndarray, limit: float) -> np.ndarray:

@@ -218,7 +218,8 @@ def random_sparse_graph(n: int, out_degree: int, rng: np.random.Generator, name:
     ``out_degree - 1`` random extra neighbours per agent; weights 1."""
     A = np.zeros((n, n))
     idx = np.arange(n)
-    A[idx, (idx - 1) % n] = 1.0  # i hears i-1: a directed ring
+    if n > 1:
+        A[idx, (idx - 1) % n] = 1.0  # i hears i-1: a directed ring
     for _ in range(max(out_degree - 1, 0)):
         j = rng.integers(0, n, size=n)
         keep = j != idx
