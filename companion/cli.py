@@ -70,7 +70,9 @@ def check_report(cfg) -> tuple[dict, list[str], bool]:
                  f"{nv.rho_period:.6g} => {'stable' if nv.stable else 'UNSTABLE'}")
     if nv.stable:
         lines.append(f"  per-step contraction {nv.rate_per_step:.6f}; error /1000 in about {nv.settling_time_s:.1f} s")
-    if nv.jsr_products > 1:
+    if nv.jsr_products == 0:
+        pass  # not computed (see the note)
+    elif nv.jsr_products > 1:
         lines.append(f"  arbitrary switching among the graphs with dwell >= {nv.dwell} samples: joint spectral radius "
                      f"per step in [{nv.jsr_lower:.6f}, {nv.jsr_upper:.6f}] ({nv.jsr_products} products)"
                      + (" => stable under any such switching" if nv.jsr_upper < 1 else

@@ -113,6 +113,16 @@ class EdgeSet:
     def __len__(self) -> int:
         return int(self.edge_i.size)
 
+    @property
+    def tau_top(self) -> int:
+        """The largest tau_ij of the set (-1 when empty)."""
+        try:
+            return self._tau_top
+        except AttributeError:
+            top = int(self.tau.max()) if self.tau.size else -1
+            object.__setattr__(self, "_tau_top", top)
+            return top
+
 
 class ErrorHistory:
     """Ring buffer of eps(k) = x(k) - h(k) for k - tau_max .. k.
@@ -133,6 +143,8 @@ class ErrorHistory:
 
     def delayed(self, edges: EdgeSet) -> np.ndarray:
         """eps_j(k - tau_ij) for every edge: (E, 2, D)."""
+        if edges.tau_top >= self.depth:
+            raise ValueError(f"an edge has tau = {edges.tau_top} samples but the history keeps {self.depth - 1}")
         slot = np.maximum(self.k - edges.tau, 0) % self.depth
         return self.buf[slot, edges.edge_j]
 

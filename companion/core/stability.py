@@ -58,7 +58,7 @@ def theorem1_conditions(gains: Gains, T: float, d_max: float) -> list[Condition]
     ]
     if k21 > 0 and k22 > 0:
         R = k22 / k21
-        lhs = 1 + (1 + k12 * R) * T / R
+        lhs = 1 + T * k21 / k22 + k12 * T  # = 1 + (1 + k12 R_K) T / R_K, finite for any positive k21, k22
         rhs = d_max * k22 * T
         conds += [
             Condition("T < R_K", T < R, f"T = {T:g} s, R_K = k22/k21 = {R:g}"),
@@ -90,6 +90,8 @@ def algorithm1_gains(gains: Gains, T: float, d_max: float, margin: float = 0.5) 
     """
     k21 = gains.k21 if gains.k21 > 0 else 0.2
     k22 = gains.k22 if gains.k22 > 0 else 2 * k21
+    if not 1e-9 < k22 / k21 < 1e9:  # R_K degenerate: fall back to the paper's ratio R_K = 2
+        k21 = k22 / 2
     if k22 / k21 <= T:
         k22 = 10 * T * k21
     R = k22 / k21
@@ -205,11 +207,68 @@ def _jsr_bounds(blocks: list[np.ndarray], max_len: int, budget: int = 1500) -> t
     return lower, upper, count
 
 
+DENSE_LIMIT = 1500  # lifted state size above which the verdict uses power iteration
+
+
+def _power_iteration_verdict(schedule: Schedule, tau: np.ndarray, tau_max: int, gains: Gains, T: float,
+                             periods: int = 40, seed: int = 0) -> NumericVerdict:
+    """rho(Phi) estimated by iterating the error dynamics (12) over whole
+    schedule periods from a random start, without forming Gamma (for large N).
+
+    The growth of ||eta|| per period converges to rho(Phi); for k11 = 0 the
+    common-offset direction is projected out after every period (the quotient).
+    """
+    from .protocol import EdgeSet, ErrorHistory, protocol_input
+
+    n = schedule.n
+    rng = np.random.default_rng(seed)
+    edge_sets = [EdgeSet.from_adjacency(g.A, tau, tau_max) for g in schedule.graphs]
+    quotient = gains.k11 == 0
+    hist = ErrorHistory(np.zeros((n, 2, 1)), tau_max)
+    hist.buf[:] = rng.normal(size=hist.buf.shape)
+    period = schedule.period if schedule.repeat else 1
+    zero_a = np.zeros((n, 1))
+    logs = []
+
+    def project(buf):
+        if quotient:
+            buf[:, :, 0, :] -= buf[:, :, 0, :].mean()
+        return buf
+
+    project(hist.buf)
+    norm0 = np.linalg.norm(hist.buf)
+    hist.buf /= norm0
+    k = 0
+    for _ in range(periods):
+        for _ in range(period):
+            e = edge_sets[schedule.graph_index(k) if schedule.repeat else schedule.segments[-1][0]]
+            eps = hist.current
+            u = protocol_input(eps, zero_a, hist.delayed(e), e.edge_i, e.a, gains)
+            hist.push(np.stack([eps[:, 0] + T * eps[:, 1], eps[:, 1] + T * u], axis=1))
+            k += 1
+        project(hist.buf)
+        growth = np.linalg.norm(hist.buf)
+        logs.append(np.log(max(growth, 1e-300)))
+        hist.buf /= growth
+    rho = float(np.exp(np.mean(logs[len(logs) // 2:])))
+    rate = rho ** (1 / period)
+    settle = (math.log(1e-3) / math.log(rate)) * T if 0 < rate < 1 else math.inf
+    notes = [f"{2 * n * (tau_max + 1)} lifted states: rho estimated by power iteration over {periods} periods; "
+             "arbitrary-switching bound not computed"]
+    if quotient:
+        notes.append("k11 = 0: eps converges to a common offset; rho is taken on the quotient by that direction")
+    return NumericVerdict(stable=bool(rho < 1.0), period=period, rho_period=rho, rate_per_step=rate,
+                          settling_time_s=settle, quotient=quotient, jsr_lower=math.nan, jsr_upper=math.nan,
+                          dwell=min(length for _, length in schedule.segments), jsr_products=0, notes=notes)
+
+
 def numeric_verdict(schedule: Schedule, tau: np.ndarray, tau_max: int, gains: Gains, T: float,
                     jsr_max_len: int = 6) -> NumericVerdict:
     """Spectral radius of Gamma over one schedule period, and JSR bounds under
     arbitrary switching with the schedule's shortest dwell time."""
     n = schedule.n
+    if 2 * n * (tau_max + 1) > DENSE_LIMIT:
+        return _power_iteration_verdict(schedule, tau, tau_max, gains, T)
     used = sorted({g for g, _ in schedule.segments})
     gam = {g: lifted_transition(schedule.graphs[g].A, tau, tau_max, gains, T) for g in used}
     basis = _quotient_basis(list(gam.values()), n, tau_max)

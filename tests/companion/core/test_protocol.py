@@ -253,3 +253,10 @@ def test_formation_error_is_the_two_norm():
     e = rng.normal(size=(5, 2, 3))
     assert formation_error(e) == pytest.approx(math.sqrt(sum(float(x) ** 2 for x in e.ravel())), rel=1e-14)
     assert formation_error(np.zeros((4, 2, 2))) == 0.0
+
+
+def test_history_refuses_an_edge_older_than_it_keeps():
+    hist = ErrorHistory(np.zeros((2, 2, 2)), tau_max=2)
+    edges = EdgeSet.from_adjacency(np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0, 4], [0, 0]]), tau_max=4)
+    with pytest.raises(ValueError, match="tau = 4"):
+        hist.delayed(edges)

@@ -252,9 +252,8 @@ def test_random_sparse_graph_has_spanning_tree_and_no_self_loops(n, out_degree, 
         assert g.A[i, (i - 1) % n] == 1.0
 
 
-@pytest.mark.xfail(strict=True, reason="random_sparse_graph(1, ...) builds the ring edge A[0, 0] = 1, a self loop "
-                                        "that Graph rejects; a single agent should give the empty graph")
 def test_random_sparse_graph_single_agent_is_the_empty_graph():
+    # regression: the ring edge for n = 1 used to be the self loop A[0, 0] = 1, which Graph rejects
     g = random_sparse_graph(1, 2, np.random.default_rng(0))
     assert g.n == 1
     assert has_spanning_tree(g.A)
