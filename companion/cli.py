@@ -1,5 +1,8 @@
 """The ``companion`` command.
 
+    companion --id N --config FILE       run the flight daemon for agent N (systemd runs this)
+    companion ctl ACTION --config FILE   ground control: takeoff, start, land, hold, kill, formation, status, monitor
+    companion plot RECORD... --out DIR   the paper's figures from flight records
     companion config schema              print the swarm.yaml JSON Schema
     companion config check FILE          validate a swarm.yaml (exit 0 ok, 2 bad)
     companion check --config FILE        Theorem 1, (10) and the numerical verdict (exit 0 pass, 1 fail)
@@ -120,10 +123,61 @@ def cmd_check(args) -> int:
     return 0 if passed else 1
 
 
+def cmd_daemon(args) -> int:
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        return _err(exc.first())
+    if not 1 <= args.id <= cfg.n:
+        return _err(f"--id {args.id}: the config has agents 1..{cfg.n}")
+    from pathlib import Path
+
+    from .daemon import run_daemon
+
+    return run_daemon(cfg, args.id, config_text=Path(args.config).read_text(encoding="utf-8"))
+
+
+def cmd_ctl(args) -> int:
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        return _err(exc.first())
+    from .ctl import main as ctl_main
+    from .transport.base import TransportError
+
+    try:
+        return ctl_main(args, cfg)
+    except TransportError as exc:
+        return _err(str(exc))
+
+
+def cmd_plot(args) -> int:
+    from .plot import main as plot_main
+
+    return plot_main([*args.records, "--out", args.out])
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="companion", description="Time-varying formation control for PX4 swarms.")
     p.add_argument("--version", action="version", version=f"companion {__version__}")
+    p.add_argument("--id", type=int, metavar="N", help="run the flight daemon for agent N")
+    p.add_argument("--config", metavar="FILE", help="swarm.yaml (with --id)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    ct = sub.add_parser("ctl", help="ground control over zenoh")
+    ct.add_argument("action", choices=["takeoff", "start", "land", "hold", "kill", "formation", "status", "monitor"])
+    ct.add_argument("file", nargs="?", help="formation: a YAML file with a formation section's content")
+    ct.add_argument("--config", required=True, metavar="FILE")
+    ct.add_argument("--target", type=int, default=0, metavar="ID", help="one agent (default 0: all)")
+    ct.add_argument("--connect", action="append", metavar="ENDPOINT", help="zenoh endpoint (overrides the config)")
+    ct.add_argument("--altitude", type=float, help="takeoff height, m (default vehicle.takeoff_altitude)")
+    ct.add_argument("--lead", type=float, default=3.0, help="start/formation: seconds ahead (default 3)")
+    ct.add_argument("--wait", type=float, default=2.0, help="status: seconds to listen")
+    ct.add_argument("--duration", type=float, help="monitor: stop after S seconds")
+    ct.set_defaults(func=cmd_ctl)
+    pl = sub.add_parser("plot", help="the paper's figures from flight records")
+    pl.add_argument("records", nargs="+", metavar="RECORD")
+    pl.add_argument("--out", required=True, metavar="DIR")
+    pl.set_defaults(func=cmd_plot)
     pc = sub.add_parser("config", help="the swarm.yaml schema and validation")
     csub = pc.add_subparsers(dest="config_command", metavar="SUBCOMMAND", required=True)
     csub.add_parser("schema", help="print the JSON Schema of swarm.yaml").set_defaults(func=cmd_config_schema)
@@ -140,6 +194,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command is None and args.id is not None:
+        if not args.config:
+            return _err("--id needs --config FILE")
+        return cmd_daemon(args)
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2

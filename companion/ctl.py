@@ -1,0 +1,181 @@
+"""Ground control: ``companion ctl {takeoff,start,land,hold,kill,formation,status,monitor} --config FILE``.
+
+Commands go out as CMD messages on <prefix>/cmd with sender id 0 (the ground
+station; daemons ignore commands from anyone else). ``start`` sends a common
+epoch, a tick boundary ``--lead`` seconds ahead, so that every agent's
+formation starts at the same sample. ``status`` prints one table of what the
+agents publish; ``monitor`` keeps it live (modes, delays per edge, Df).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import sys
+import time
+
+import numpy as np
+
+from . import keys, wire
+from .config import SwarmConfig
+from .core.formation import sample
+from .scenario import build
+
+GROUND = 0
+
+
+def _transport(cfg: SwarmConfig, connect: list[str] | None):
+    from .transport.zenoh_transport import ZenohTransport
+
+    tc = cfg.transport
+    if connect:
+        tc = tc.model_copy(update={"connect": connect, "listen": []})
+    return ZenohTransport(tc)
+
+
+def start_epoch(T: float, lead: float, now: float) -> float:
+    """The first tick boundary at least ``lead`` seconds from now."""
+    return math.ceil((now + lead) / T) * T
+
+
+async def send(cfg: SwarmConfig, command: wire.Command, *, target: int = 0, epoch: float | None = None,
+               arg: float = 0.0, payload: str = "", connect=None, repeat: int = 3) -> wire.Cmd:
+    """Publish a command (a few times, 50 ms apart: zenoh best-effort; daemons act on it once)."""
+    tr = _transport(cfg, connect)
+    prefix = cfg.transport.key_prefix or cfg.swarm
+    seq = wire.SeqCounter()
+    async with tr:
+        await asyncio.sleep(0.5)  # let the session find its peers before publishing
+        msg = wire.Cmd(sender=GROUND, seq=seq.next(wire.Kind.CMD), send_time=time.time(), command=command,
+                       target=target, epoch=epoch, arg=arg, payload=payload)
+        for _ in range(repeat):
+            tr.publish(keys.cmd(prefix), msg.encode())
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.2)
+    return msg
+
+
+class SwarmView:
+    """What the ground hears: the newest STATE and HEALTH of each agent, and Df."""
+
+    def __init__(self, cfg: SwarmConfig):
+        self.cfg = cfg
+        self.sc = build(cfg)
+        self.states: dict[int, tuple[wire.State, float]] = {}
+        self.health: dict[int, tuple[wire.Health, float]] = {}
+        self.k0: int | None = None
+        self.drops = wire.DropCounter()
+
+    def on_state(self, key, payload, recv):
+        msg, _ = wire.safe_decode(wire.Kind.STATE, payload, expected_id=keys.agent_id(key), now=recv,
+                                  drops=self.drops)
+        if msg is not None and 1 <= msg.sender <= self.cfg.n:
+            self.states[msg.sender] = (msg, recv)
+
+    def on_health(self, key, payload, recv):
+        msg, _ = wire.safe_decode(wire.Kind.HEALTH, payload, expected_id=keys.agent_id(key), now=recv,
+                                  drops=self.drops)
+        if msg is not None and 1 <= msg.sender <= self.cfg.n:
+            self.health[msg.sender] = (msg, recv)
+
+    def on_cmd(self, key, payload, recv):
+        msg, _ = wire.safe_decode(wire.Kind.CMD, payload, now=recv)
+        if msg is not None and msg.command == wire.Command.START and msg.epoch is not None:
+            self.k0 = math.floor(msg.epoch / self.cfg.T + 1e-9)
+
+    def formation_error(self) -> float | None:
+        """Df over the agents' newest states (each at its own sample), when the start is known."""
+        if self.k0 is None or not self.states:
+            return None
+        d = self.cfg.axes
+        total = 0.0
+        for j, (s, _) in self.states.items():
+            if s.mode != wire.FlightMode.FORMATION:
+                return None
+            h = sample(self.sc.formation, [max(s.k - self.k0, 0)], self.cfg.T, exact=self.sc.exact)
+            e = np.concatenate([np.array(s.position[:d]) - h.hp[0, j - 1], np.array(s.velocity[:d]) - h.hv[0, j - 1]])
+            total += float(e @ e)
+        return math.sqrt(total)
+
+    def table(self):
+        from rich.table import Table
+
+        now = time.time()
+        t = Table(title=f"swarm {self.cfg.swarm}: {len(self.states)}/{self.cfg.n} agents heard")
+        for col in ("agent", "mode", "k", "age ms", "position", "edges (id: mean/p95 ms, tau, loss)", "flags"):
+            t.add_column(col)
+        for a in self.cfg.agents:
+            st = self.states.get(a.id)
+            hl = self.health.get(a.id)
+            if st is None:
+                t.add_row(str(a.id), "[red]not heard[/red]", "", "", "", "", "")
+                continue
+            s, recv = st
+            edges = ""
+            flags = ""
+            if hl is not None:
+                h = hl[0]
+                edges = " ".join(f"{e.neighbour}:{e.mean_ms:.0f}/{e.p95_ms:.0f},{e.tau_samples},{e.loss:.0%}"
+                                 + ("" if e.active else "*") for e in h.edges)
+                flags = str(h.flags.name or "") if h.flags else ""
+            pos = ", ".join(f"{x:+.2f}" for x in s.position[: self.cfg.axes])
+            t.add_row(str(a.id), wire.FlightMode(s.mode).name, str(s.k), f"{(now - recv) * 1e3:.0f}", pos, edges, flags)
+        df = self.formation_error()
+        t.caption = f"Df = {df:.3f}" if df is not None else "Df: needs every agent in FORMATION and a START seen"
+        return t
+
+
+async def watch(cfg: SwarmConfig, seconds: float | None, connect=None, live: bool = False) -> SwarmView:
+    view = SwarmView(cfg)
+    prefix = cfg.transport.key_prefix or cfg.swarm
+    tr = _transport(cfg, connect)
+    async with tr:
+        tr.subscribe(keys.all_states(prefix), view.on_state)
+        tr.subscribe(keys.all_health(prefix), view.on_health)
+        tr.subscribe(keys.cmd(prefix), view.on_cmd)
+        if live:
+            from rich.live import Live
+
+            end = None if seconds is None else time.time() + seconds
+            with Live(view.table(), refresh_per_second=4) as lv:
+                while end is None or time.time() < end:
+                    await asyncio.sleep(0.25)
+                    lv.update(view.table())
+        else:
+            await asyncio.sleep(seconds or 2.0)
+    return view
+
+
+def main(args, cfg: SwarmConfig) -> int:
+    from rich.console import Console
+
+    C = wire.Command
+    connect = args.connect or None
+    try:
+        if args.action == "takeoff":
+            asyncio.run(send(cfg, C.TAKEOFF, target=args.target, arg=args.altitude or cfg.vehicle.takeoff_altitude,
+                             connect=connect))
+        elif args.action == "start":
+            epoch = start_epoch(cfg.T, args.lead, time.time())
+            asyncio.run(send(cfg, C.START, target=args.target, epoch=epoch, connect=connect))
+            print(f"start: formation epoch {epoch:.3f} (in {epoch - time.time():.1f} s), "
+                  f"sample k0 = {math.floor(epoch / cfg.T + 1e-9)}")
+        elif args.action in ("land", "hold", "kill"):
+            asyncio.run(send(cfg, {"land": C.LAND, "hold": C.HOLD, "kill": C.KILL}[args.action], target=args.target,
+                             connect=connect))
+        elif args.action == "formation":
+            text = open(args.file, encoding="utf-8").read()
+            at = time.time() + args.lead
+            asyncio.run(send(cfg, C.SET_FORMATION, target=args.target, arg=at, payload=text, connect=connect))
+        elif args.action == "status":
+            view = asyncio.run(watch(cfg, args.wait, connect))
+            Console().print(view.table())
+            return 0 if len(view.states) == cfg.n else 1
+        elif args.action == "monitor":
+            asyncio.run(watch(cfg, args.duration, connect, live=True))
+    except KeyboardInterrupt:
+        return 0
+    except (OSError, wire.WireError) as exc:
+        print(f"companion: error: {exc}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,615 @@
+"""The flight daemon: ``companion --id N --config swarm.yaml``.
+
+The runtime composes the drivers (transport, vehicle, mocap) with the pure
+core; it owns time, the flight state machine and safety. Each tick k of the
+swarm clock (t_k = epoch + k T):
+
+1. read the newest mocap pose, estimate the velocity, check mocap freshness,
+   the vehicle's link and mode (pilot takeover), the geofence;
+2. publish this agent's STATE for sample k;
+3. in FORMATION: wait up to ``gather`` for the in-neighbours' sample k, then
+   take for each in-edge of G(kappa) the newest sample x_j(k - tau_ij), form
+   eps_j = x_j - h_j at the sender's own sample, and compute u_i with the
+   core's protocol (5); send v_i + T u_i with u_i as feed-forward;
+4. in the other phases: what the state machine's phase asks for (stream a
+   hold setpoint, nothing, ...);
+5. record the tick, kick the watchdogs.
+
+A watchdog thread sends a zero-velocity setpoint if the loop stalls (MAVSDK
+re-sends the last setpoint by itself, which would otherwise keep a stalled
+vehicle flying its last command). Network input never raises into the loop;
+an unexpected error in a tick is logged and makes the state machine land.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import keys, wire
+from . import statemachine as S
+from .clock import SwarmClock, Ticker
+from .config import SwarmConfig
+from .core.formation import Formation, FormationSequence, sample
+from .core.protocol import agent_input
+from .estimator import VelocityEstimator
+from .neighbours import NeighbourTable
+from .safety import Geofence, MocapStatus, MocapWatch, SeparationMonitor, clamp_setpoint
+from .scenario import build, build_formation
+from .vehicle.base import AutopilotMode, Vehicle, VehicleError
+
+log = logging.getLogger("companion")
+
+HEIGHT_P = 1.0  # height hold for axes = 2: v_z = HEIGHT_P (z_ref - z)
+HOLD_P = 0.95  # position hold while streaming (HOVER): v = HOLD_P (p_ref - p), as PX4's MPC_XY_P
+GROUND_ID = 0  # the ground station's sender id
+
+
+@dataclass
+class LoopStats:
+    lateness: deque = field(default_factory=lambda: deque(maxlen=1200))  # s
+    compute: deque = field(default_factory=lambda: deque(maxlen=1200))  # s
+    latency: deque = field(default_factory=lambda: deque(maxlen=1200))  # mocap received -> setpoint out, s
+    ticks: int = 0
+    missed: int = 0
+    started: float = 0.0
+
+    @staticmethod
+    def pct(d, q) -> float:
+        return float(np.percentile(np.asarray(d), q)) if d else float("nan")
+
+    def summary(self) -> dict:
+        ms = 1e3
+        return {
+            "ticks": self.ticks, "missed_deadlines": self.missed,
+            "jitter_ms": {"p50": self.pct(self.lateness, 50) * ms, "p99": self.pct(self.lateness, 99) * ms,
+                          "max": (max(self.lateness) * ms) if self.lateness else float("nan")},
+            "compute_ms": {"p50": self.pct(self.compute, 50) * ms, "p99": self.pct(self.compute, 99) * ms},
+            "mocap_to_setpoint_ms": {"p50": self.pct(self.latency, 50) * ms, "p99": self.pct(self.latency, 99) * ms},
+        }
+
+
+class Watchdog(threading.Thread):
+    """Sends the vehicle a safe setpoint from its own thread if the loop stops ticking."""
+
+    def __init__(self, vehicle: Vehicle, timeout: float, clock=time.monotonic):
+        super().__init__(name="companion-watchdog", daemon=True)
+        self.vehicle, self.timeout, self.clock = vehicle, timeout, clock
+        self.beat = clock()
+        self.armed = False  # only while the daemon streams setpoints
+        self.fired = 0
+        self._stop = threading.Event()
+
+    def kick(self, streaming: bool) -> None:
+        self.beat = self.clock()
+        self.armed = streaming
+
+    def run(self) -> None:
+        while not self._stop.wait(self.timeout / 4):
+            if self.armed and self.clock() - self.beat > self.timeout:
+                try:
+                    self.vehicle.safe_setpoint_threadsafe()
+                except Exception:  # pragma: no cover - last line of defence
+                    log.exception("watchdog could not send the safe setpoint")
+                if self.fired == 0 or self.clock() - self.beat > 10 * self.timeout:
+                    log.error("control loop stalled for %.0f ms: zero-velocity setpoint sent",
+                              (self.clock() - self.beat) * 1e3)
+                self.fired += 1
+                self.beat = self.clock()  # re-send every timeout while stalled
+
+    def stop(self) -> None:
+        self._stop.set()
+
+
+class Daemon:
+    def __init__(self, cfg: SwarmConfig, agent_id: int, *, transport=None, vehicle: Vehicle | None = None,
+                 mocap=None, recorder=None, notifier=None, clock=time.time, gather: float | None = None):
+        if not 1 <= agent_id <= cfg.n:
+            raise ValueError(f"--id {agent_id} is not one of the config's agents 1..{cfg.n}")
+        self.cfg, self.id, self.i = cfg, agent_id, agent_id - 1
+        self.sc = build(cfg)
+        self.T = cfg.T
+        self.dim = cfg.axes
+        self.prefix = cfg.transport.key_prefix or cfg.swarm
+        self.clock = SwarmClock(cfg.T, 0.0, clock)
+        self.now = clock
+        self.gather = 0.2 * cfg.T if gather is None else gather
+        self.formation: Formation = self.sc.formation
+        self.k0: int | None = None  # sample at which the formation starts (from START)
+        self.drops = wire.DropCounter()
+        self.seq = wire.SeqCounter()
+        self.neighbours = NeighbourTable(agent_id, cfg.T, cfg.delays.tau_max, cfg.safety.neighbour_timeout)
+        self.sm = S.FlightStateMachine()
+        sf = cfg.safety
+        self.geofence = Geofence(sf.geofence.min, sf.geofence.max)
+        self.separation = SeparationMonitor(sf.min_separation)
+        self.mocap_watch = MocapWatch(sf.mocap_timeout, sf.mocap_land_after)
+        self.estimator = VelocityEstimator()
+        self.stats = LoopStats()
+        self.transport = transport
+        self.vehicle = vehicle
+        self.mocap = mocap
+        self.recorder = recorder
+        self.notifier = notifier
+        self.watchdog: Watchdog | None = None
+        self.hold_point: np.ndarray | None = None
+        self.altitude = cfg.vehicle.takeoff_altitude
+        self._arrived = asyncio.Event()
+        self._pending: list[tuple[object, str]] = []  # (event, detail) raised outside the tick
+        self._tasks: set[asyncio.Task] = set()
+        self._offboard = False  # we put the autopilot in OFFBOARD and believe it still is
+        self._exit = asyncio.Event()
+        self._last_health = 0.0
+        self._last_u = np.zeros(self.dim)
+        self._signals = 0
+
+    # -------------------------------------------------------------- wiring
+    def _home(self) -> np.ndarray:
+        p = np.zeros(3)
+        p[: self.dim] = self.sc.p0[self.i][: self.dim]
+        p[2] = 0.0
+        return p
+
+    async def _open(self) -> None:
+        cfg = self.cfg
+        if self.transport is None:
+            from .transport.zenoh_transport import ZenohTransport
+
+            self.transport = ZenohTransport(cfg.transport)
+        if self.vehicle is None:
+            driver = cfg.agents[self._agent_index()].vehicle.driver or cfg.vehicle.driver
+            if driver != "sim":
+                raise VehicleError(f"vehicle driver {driver!r} is not available in this release (use 'sim')")
+            from .vehicle.sim import SimVehicle
+
+            self.vehicle = SimVehicle(plant=cfg.vehicle.plant, params=cfg.sim.realistic, T=cfg.T, home=self._home(),
+                                      seed=cfg.sim.seed + self.id)
+        if self.mocap is None:
+            from .mocap.sources import SimMocap, ZenohMocap
+
+            if cfg.mocap.driver == "sim":
+                self.mocap = SimMocap(self.vehicle, clock=self.now)
+            else:
+                self.mocap = ZenohMocap(self.transport, self.prefix, self.id, self.drops, clock=self.now)
+        await self.transport.start()
+        self.transport.subscribe(keys.all_states(self.prefix), self._on_state)
+        self.transport.subscribe(keys.cmd(self.prefix), self._on_cmd)
+        await self.mocap.start()
+        await self.vehicle.connect(cfg.vehicle.connect_timeout)
+        self.watchdog = Watchdog(self.vehicle, cfg.safety.watchdog_timeout)
+        self.watchdog.start()
+
+    def _agent_index(self) -> int:
+        return next(m for m, a in enumerate(self.cfg.agents) if a.id == self.id)
+
+    async def _close(self) -> None:
+        if self.watchdog is not None:
+            self.watchdog.stop()
+        for t in list(self._tasks):
+            t.cancel()
+        for part in (self.mocap, self.vehicle, self.transport):
+            if part is not None:
+                try:
+                    await part.close()
+                except Exception:  # closing must finish whatever one part does
+                    log.exception("closing %s failed", type(part).__name__)
+        if self.recorder is not None:
+            self.recorder.close()
+
+    # ----------------------------------------------------------- network in
+    def _on_state(self, key: str, payload: bytes, recv_time: float) -> None:
+        sender = keys.agent_id(key)
+        msg, reason = wire.safe_decode(wire.Kind.STATE, payload, expected_id=sender, now=recv_time,
+                                       drops=self.drops)
+        if msg is None:
+            return
+        if not 1 <= msg.sender <= self.cfg.n:
+            self.drops.record("unknown_agent")
+            return
+        why = self.neighbours.accept(msg, recv_time, self.clock.k_of(recv_time))
+        if why is not None:
+            if why != "own":
+                self.drops.record(why)
+            return
+        self._arrived.set()
+
+    def _on_cmd(self, key: str, payload: bytes, recv_time: float) -> None:
+        msg, reason = wire.safe_decode(wire.Kind.CMD, payload, now=recv_time, drops=self.drops)
+        if msg is None:
+            log.warning("command dropped: %s", reason)
+            return
+        if msg.sender != GROUND_ID:
+            self.drops.record("cmd_not_from_ground")
+            log.warning("command from sender %d ignored: only the ground station (id 0) commands", msg.sender)
+            return
+        if not msg.addressed_to(self.id):
+            return
+        C = wire.Command
+        if msg.command == C.TAKEOFF:
+            self.altitude = msg.arg if msg.arg > 0 else self.cfg.vehicle.takeoff_altitude
+            self._post(S.CmdTakeoff(self.altitude), "ground: takeoff")
+        elif msg.command == C.START:
+            self._post(S.CmdStart(msg.epoch), f"ground: start at {msg.epoch:.3f}")
+        elif msg.command == C.LAND:
+            self._post(S.CmdLand(), "ground: land")
+        elif msg.command == C.HOLD:
+            self._post(S.CmdHold(), "ground: hold")
+        elif msg.command == C.KILL:
+            self._post(S.CmdKill(), "ground: kill")
+        elif msg.command == C.SET_FORMATION:
+            self._set_formation(msg.payload, msg.arg)
+        elif msg.command == C.STATUS_REQUEST:
+            self._last_health = 0.0
+
+    def _set_formation(self, text: str, t_switch: float) -> None:
+        """Blend into a new formation from swarm time t_switch (C2 transition)."""
+        import yaml
+        from pydantic import TypeAdapter
+
+        from .config import FormationConfig, _check_formation
+
+        try:
+            spec = TypeAdapter(FormationConfig).validate_python(yaml.safe_load(text))
+            problems = _check_formation(spec, self.cfg.n, self.dim, ("formation",))
+            if problems:
+                raise ValueError("; ".join(m for _, m in problems))
+            new = build_formation(spec, self.cfg.n, self.dim)
+        except Exception as exc:  # a bad formation from the ground must not touch the running one
+            self._event("set_formation_rejected", str(exc).splitlines()[0])
+            return
+        start = self.clock.k_of(t_switch) if t_switch > 0 else self.clock.k_now() + int(1 / self.T)
+        kappa = start - (self.k0 if self.k0 is not None else start)
+        self.formation = FormationSequence((self.formation, new), (0.0, max(kappa, 1) * self.T), transition=2.0)
+        self._event("set_formation", f"new formation from sample {start}")
+
+    def _post(self, event, detail: str) -> None:
+        self._pending.append((event, detail))
+
+    # -------------------------------------------------------- state machine
+    def _event(self, kind: str, detail: str) -> None:
+        log.info("%s: %s", kind, detail)
+        if self.recorder is not None:
+            self.recorder.event(kind, detail, self.now())
+
+    def _fire(self, event, detail: str = "") -> None:
+        tr = self.sm.handle(event, self.now())
+        if tr is None:
+            log.debug("event %s ignored in %s", type(event).__name__, self.sm.phase.name)
+            return
+        self._event("transition", f"{tr.source.name} -> {tr.target.name}: {tr.reason}"
+                    + (f" ({detail})" if detail else ""))
+        if isinstance(event, S.CmdStart):
+            self.k0 = self.clock.k_of(event.epoch)
+        self._spawn(self._act(tr))
+
+    def _spawn(self, coro) -> None:
+        t = asyncio.ensure_future(coro)
+        self._tasks.add(t)
+        t.add_done_callback(self._tasks.discard)
+
+    async def _act(self, tr) -> None:
+        """Carry out a transition's actions on the vehicle; a refusal becomes an event."""
+        v = self.vehicle
+        for action in tr.actions:
+            try:
+                if action == S.Action.ARM:
+                    await v.arm()
+                elif action == S.Action.TAKEOFF:
+                    await v.takeoff(self.altitude)
+                elif action == S.Action.START_OFFBOARD:
+                    await self._start_offboard()
+                elif action == S.Action.HOLD:
+                    self._offboard = False
+                    await v.hold()
+                elif action == S.Action.LAND:
+                    self._offboard = False
+                    await v.land()
+                elif action == S.Action.STOP_OFFBOARD:
+                    self._offboard = False
+                    await v.stop_offboard()
+                elif action == S.Action.KILL:
+                    self._offboard = False
+                    await v.kill()
+            except VehicleError as exc:
+                self._event("vehicle_refused", f"{action.name}: {exc}")
+                if action == S.Action.START_OFFBOARD:
+                    self._post(S.OffboardRefused(str(exc)), str(exc))
+                elif tr.target not in (S.Phase.FAILSAFE_LAND, S.Phase.KILLED):
+                    self._post(S.Error(f"{action.name} refused: {exc}"), str(exc))
+                return
+
+    async def _start_offboard(self) -> None:
+        """Offboard needs setpoints streamed first: HOVER streams them already (>= 1 s); retry as configured."""
+        last = None
+        for attempt in range(self.cfg.vehicle.offboard_retries + 1):
+            try:
+                await self.vehicle.start_offboard()
+                self._offboard = True
+                return
+            except VehicleError as exc:
+                last = exc
+                await asyncio.sleep(0.2)
+        raise VehicleError(f"offboard refused after {self.cfg.vehicle.offboard_retries + 1} attempts: {last}")
+
+    # ----------------------------------------------------------------- tick
+    def _h(self, kappa: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        s = sample(self.formation, [max(kappa, 0)], self.T, exact=self.sc.exact)
+        return s.hp[0], s.hv[0], s.ha[0]
+
+    def _in_neighbours(self, kappa: int) -> dict[int, float]:
+        A = self.sc.schedule.adjacency_at(max(kappa, 0))
+        return {int(j) + 1: float(A[self.i, j]) for j in np.nonzero(A[self.i])[0]}
+
+    def _checks(self, now: float, pose, vs) -> None:
+        """Turn what the sensors say into state-machine events."""
+        st = self.mocap_watch.update(now, None if pose is None else pose.meas_time)
+        if st is not None:
+            ev = {MocapStatus.LOST: S.MocapLost(), MocapStatus.LOST_LONG: S.MocapLostLong(),
+                  MocapStatus.OK: S.MocapRecovered()}[st]
+            self._fire(ev, f"mocap {st.name.lower()}")
+        if not vs.connected:
+            self._fire(S.LinkLost(), "no link to the vehicle")
+        elif self.sm.phase == S.Phase.BOOT:
+            self._fire(S.VehicleConnected())
+        elif self.sm.link_lost:
+            self._fire(S.LinkRecovered())
+        if vs.connected:
+            if self._offboard and vs.mode != AutopilotMode.OFFBOARD and self.sm.is_airborne:
+                self._offboard = False
+                self._fire(S.PilotTakeover(vs.mode.value), f"autopilot mode is {vs.mode.value}, not offboard")
+            elif vs.mode == AutopilotMode.MANUAL and self.sm.is_airborne:
+                self._fire(S.PilotTakeover(vs.mode.value), "a pilot switched to a manual mode")
+            if self.sm.phase == S.Phase.TAKEOFF and vs.in_air and vs.mode == AutopilotMode.HOLD:
+                self._fire(S.ReachedAltitude())
+            if self.sm.phase in (S.Phase.LANDING, S.Phase.FAILSAFE_LAND, S.Phase.STANDDOWN, S.Phase.KILLED) \
+                    and not vs.armed and not vs.in_air:
+                self._fire(S.Landed())
+            if self.sm.phase == S.Phase.LANDED and not vs.armed:
+                self._fire(S.Disarmed())
+        if pose is not None and self.sm.is_airborne:
+            why = self.geofence.breach(pose.position)
+            if why:
+                self._fire(S.GeofenceBreach(why), why)
+
+    async def _tick(self, k: int, late: float) -> None:
+        t_tick = self.clock.t_of(k)
+        now = self.now()
+        for ev, detail in self._pending:
+            self._fire(ev, detail)
+        self._pending.clear()
+        if self.watchdog is not None and self.watchdog.fired:
+            self.watchdog.fired = 0
+            self._fire(S.LoopStalled(), "the watchdog had to send a safe setpoint")
+        pose = self.mocap.latest()
+        vs = self.vehicle.state()
+        fresh = pose is not None and now - pose.meas_time <= self.cfg.safety.mocap_timeout
+        if pose is not None and fresh:
+            self.estimator.update(pose.meas_time, pose.position)
+        self._checks(now, pose if fresh else None, vs)
+        if fresh:
+            p3 = pose.position
+            if self.cfg.mocap.velocity_source == "vehicle" or pose.velocity is not None:
+                v3 = vs.velocity if self.cfg.mocap.velocity_source == "vehicle" else pose.velocity
+            else:
+                v3 = self.estimator.velocity()
+                v3 = np.zeros(3) if v3 is None else v3
+        else:
+            p3, v3 = vs.position, vs.velocity
+        mode = self.sm.phase.flight_mode
+        if fresh:
+            self._publish_state(k, pose.meas_time, p3, v3, mode)
+        out = self.sm.phase.output
+        setpoint = None
+        tick_info: dict = {}
+        if out == S.Output.STREAM_FORMATION and fresh and self.k0 is not None and k >= self.k0:
+            if self.gather > 0:
+                await self._gather(k, t_tick)
+            setpoint, tick_info = self._formation_setpoint(k, p3, v3, now)
+        elif out in (S.Output.STREAM_FORMATION, S.Output.STREAM_HOLD) and fresh:
+            setpoint = self._hold_setpoint(p3)
+        else:
+            self.hold_point = None
+        if setpoint is not None:
+            v_sp, a_sp = setpoint
+            v_sp, a_sp, clamped = clamp_setpoint(v_sp, a_sp, self.cfg.safety)
+            if self.cfg.vehicle.setpoint_mode == "velocity":
+                a_sp = None
+            self.vehicle.set_setpoint(v_sp, a_sp, self.cfg.vehicle.yaw_deg)
+            out_t = self.now()
+            self.stats.latency.append(out_t - pose.recv_time)
+            tick_info["setpoint"] = {"v": v_sp, "a": a_sp, "clamped": clamped}
+        if self.watchdog is not None:
+            self.watchdog.kick(streaming=setpoint is not None)
+        self.stats.ticks += 1
+        self.stats.lateness.append(late)
+        self.stats.compute.append(self.now() - now)
+        if self.recorder is not None:
+            self.recorder.tick(k=k, t=t_tick, mode=self.sm.phase.name,
+                               own={"p": p3, "v": v3, "meas_time": pose.meas_time if pose else None},
+                               timing={"wake_late_ms": late * 1e3, "compute_ms": (self.now() - now) * 1e3,
+                                       "mocap_age_ms": (now - pose.meas_time) * 1e3 if pose else None},
+                               **tick_info)
+        if now - self._last_health >= 1.0:
+            self._last_health = now
+            self._publish_health(k, mode)
+
+    async def _gather(self, k: int, t_tick: float) -> None:
+        """Wait (at most until t_k + gather) for the in-neighbours' sample k."""
+        kappa = k - self.k0
+        want = [j for j in self._in_neighbours(kappa) if j in self.neighbours.links]
+        deadline = t_tick + self.gather
+        while want:
+            want = [j for j in want if (self.neighbours.links[j].latest is None
+                                        or self.neighbours.links[j].latest.k < k)]
+            remaining = deadline - self.now()
+            if not want or remaining <= 0:
+                return
+            self._arrived.clear()
+            try:
+                await asyncio.wait_for(self._arrived.wait(), remaining)
+            except asyncio.TimeoutError:
+                return
+
+    def _formation_setpoint(self, k: int, p3, v3, now: float):
+        """Protocol (5) for this agent at sample k (formation sample kappa = k - k0)."""
+        d = self.dim
+        kappa = k - self.k0
+        hp, hv, ha = self._h(kappa)
+        eps_i = np.stack([p3[:d] - hp[self.i], v3[:d] - hv[self.i]])
+        edges = self.neighbours.edges(k, self._in_neighbours(kappa), now)
+        used = [e for e in edges if e.used]
+        eps_n, a = [], []
+        nb_info = []
+        for e in edges:
+            info = {"id": e.j, "a": e.a, "tau": e.tau, "used": e.used, "why": e.why}
+            if e.sample is not None:
+                info.update(k=e.sample.k, meas_time=e.sample.meas_time, delay_ms=e.sample.delay * 1e3,
+                            p=e.sample.p, v=e.sample.v)
+            if e.used:
+                hpj, hvj, _ = self._h(e.sample.k - self.k0)  # h_j at the sender's own sample
+                eps_n.append(np.stack([e.sample.p[:d] - hpj[e.j - 1], e.sample.v[:d] - hvj[e.j - 1]]))
+                a.append(e.a)
+            nb_info.append(info)
+        u = agent_input(eps_i, ha[self.i], np.array(eps_n).reshape(len(used), 2, d), np.array(a), self.sc.gains)
+        self._last_u = u
+        v_sp = np.zeros(3)
+        a_sp = np.zeros(3)
+        v_sp[:d] = v3[:d] + self.T * u
+        a_sp[:d] = u
+        if d == 2:
+            v_sp[2] = HEIGHT_P * (self.altitude - p3[2])
+        positions = self.neighbours.positions(now)
+        close = self.separation.check(p3[:d], {j: q[:d] for j, q in positions.items()})
+        if close:
+            self._post(S.SeparationViolation(), ", ".join(f"agent {j} at {dist:.2f} m" for j, dist in close))
+        info = {"h": {"p": hp[self.i], "v": hv[self.i], "a": ha[self.i]}, "eps": {"p": eps_i[0], "v": eps_i[1]},
+                "u": u, "neighbours": nb_info, "Df_local": float(np.linalg.norm(eps_i)), "kappa": kappa}
+        return (v_sp, a_sp), info
+
+    def _hold_setpoint(self, p3):
+        """Hold the point where streaming started (HOVER before START, or before the epoch)."""
+        if self.hold_point is None:
+            self.hold_point = np.array(p3, dtype=float)
+            self.hold_point[2] = max(self.hold_point[2], 0.2)
+        err = self.hold_point - p3
+        return HOLD_P * err, np.zeros(3)
+
+    # ---------------------------------------------------------- network out
+    def _publish_state(self, k, meas_time, p3, v3, mode) -> None:
+        d = self.dim
+        pos = np.zeros(3)
+        vel = np.zeros(3)
+        pos[:d], vel[:d] = p3[:d], v3[:d]
+        try:
+            msg = wire.State(sender=self.id, seq=self.seq.next(wire.Kind.STATE), send_time=self.now(), k=k,
+                             meas_time=meas_time, dim=d, position=tuple(pos), velocity=tuple(vel), mode=mode,
+                             flags=self._flags())
+            self.transport.publish(keys.state(self.prefix, self.id), msg.encode())
+        except (wire.WireError, ValueError) as exc:  # e.g. a position outside the plausible range
+            self._event("state_not_sent", str(exc))
+
+    def _flags(self) -> wire.HealthFlag:
+        f = wire.HealthFlag(0)
+        if self.mocap_watch.status_now != MocapStatus.OK:
+            f |= wire.HealthFlag.MOCAP_STALE
+        if self.sm.link_lost:
+            f |= wire.HealthFlag.PX4_LINK_LOST
+        return f
+
+    def _publish_health(self, k: int, mode) -> None:
+        active = set()
+        if self.k0 is not None and self.sm.phase == S.Phase.FORMATION:
+            active = {e.j for e in self.neighbours.edges(k, self._in_neighbours(k - self.k0), self.now()) if e.used}
+        s = self.stats.summary()
+        try:
+            msg = wire.Health(sender=self.id, seq=self.seq.next(wire.Kind.HEALTH), send_time=self.now(), mode=mode,
+                              flags=self._flags(), missed_deadlines=min(self.stats.missed, 2 ** 32 - 1),
+                              jitter_p99_ms=float(np.nan_to_num(s["jitter_ms"]["p99"])),
+                              loop_rate_hz=float(self._rate()), clock_offset_s=0.0,
+                              edges=tuple(self.neighbours.stats(k, active))[:255])
+            self.transport.publish(keys.health(self.prefix, self.id), msg.encode())
+        except (wire.WireError, ValueError) as exc:
+            self._event("health_not_sent", str(exc))
+        if self.recorder is not None:
+            self.recorder.health({**s, "drops": self.drops.as_dict(), "phase": self.sm.phase.name}, self.now())
+        if self.notifier is not None:
+            self.notifier.status(f"{self.sm.phase.name} k={k} jitter_p99={s['jitter_ms']['p99']:.2f}ms")
+
+    def _rate(self) -> float:
+        elapsed = self.now() - self.stats.started
+        return self.stats.ticks / elapsed if elapsed > 0 else 0.0
+
+    # ------------------------------------------------------------------ run
+    def _on_signal(self) -> None:
+        self._signals += 1
+        self._post(S.Shutdown(), "signal")
+        if self._signals > 1 and not self.sm.is_airborne:
+            self._exit.set()
+
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                loop.add_signal_handler(sig, self._on_signal)
+            except (NotImplementedError, RuntimeError):  # not the main thread (tests)
+                pass
+        try:
+            await self._open()
+        except Exception as exc:
+            log.error("start-up failed: %s", exc)
+            await self._close()
+            return 1
+        if self.notifier is not None:
+            self.notifier.ready(f"agent {self.id} ticking at {1 / self.T:g} Hz")
+        ticker = Ticker(self.clock)
+        self.stats.started = self.now()
+        try:
+            while not self._exit.is_set():
+                k, late = await ticker.next()
+                self.stats.missed = ticker.missed
+                try:
+                    await self._tick(k, late)
+                except Exception as exc:  # never crash in the air: log, land
+                    log.exception("tick %d failed", k)
+                    self._fire(S.Error(str(exc)), "tick failed")
+                if self.notifier is not None:
+                    self.notifier.watchdog()
+                if self.sm.wants_exit:
+                    break
+        finally:
+            if self.notifier is not None:
+                self.notifier.stopping("landing done, closing")
+            await self._close()
+        log.info("exit: %s", self.stats.summary())
+        return 0
+
+
+def run_daemon(cfg: SwarmConfig, agent_id: int, **kwargs) -> int:
+    """Entry point: build the daemon from the config and run it to the end."""
+    from .logsetup import setup_logging
+    from .sdnotify import SdNotifier
+
+    setup_logging(cfg.logging.level, agent_id=agent_id)
+    recorder = kwargs.pop("recorder", None)
+    if recorder is None and cfg.logging.record:
+        from pathlib import Path
+
+        from .record import FlightRecorder, record_path
+
+        record_dir = Path(cfg.logging.record_dir)
+        try:
+            record_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # fly without a record rather than not at all; say so loudly
+            logging.getLogger("companion").error("cannot create record_dir %s: %s", record_dir, exc)
+        path = record_path(record_dir, cfg.swarm, agent_id, time.time())
+        recorder = FlightRecorder(path, agent_id=agent_id, swarm=cfg.swarm, T=cfg.T, axes=cfg.axes, metadata={},
+                                  config_text=kwargs.pop("config_text", None))
+    daemon = Daemon(cfg, agent_id, recorder=recorder, notifier=SdNotifier(), **kwargs)
+    return asyncio.run(daemon.run())

@@ -1,0 +1,44 @@
+"""Velocity from motion-capture positions: a least-squares slope over a short window.
+
+Mocap gives positions only (OptiTrack to 0.1-1 mm); the protocol needs v_i
+too. The slope of a line fitted to the poses of the last ``window`` seconds
+is unbiased for constant velocity and averages the noise down; its lag is
+about window / 2 (25 ms with the default 50 ms window).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+
+class VelocityEstimator:
+    def __init__(self, window: float = 0.05, max_samples: int = 64):
+        if window <= 0:
+            raise ValueError("window must be > 0 s")
+        self.window = window
+        self.samples: deque[tuple[float, np.ndarray]] = deque(maxlen=max_samples)
+
+    def reset(self) -> None:
+        self.samples.clear()
+
+    def update(self, t: float, p) -> None:
+        """Add a pose taken at time t; older-or-equal times are ignored."""
+        p = np.asarray(p, dtype=float)
+        if not np.all(np.isfinite(p)) or not np.isfinite(t):
+            return
+        if self.samples and t <= self.samples[-1][0]:
+            return
+        self.samples.append((t, p))
+        while self.samples and self.samples[0][0] < t - self.window - 1e-9 and len(self.samples) > 2:
+            self.samples.popleft()
+
+    def velocity(self) -> np.ndarray | None:
+        """The fitted slope, or None with fewer than two poses."""
+        if len(self.samples) < 2:
+            return None
+        t = np.array([s[0] for s in self.samples])
+        P = np.array([s[1] for s in self.samples])
+        tc = t - t.mean()
+        return (tc @ (P - P.mean(axis=0))) / (tc @ tc)

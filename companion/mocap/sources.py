@@ -1,0 +1,88 @@
+"""Mocap drivers: ``sim`` (poses from the in-process sim vehicle) and
+``zenoh`` (MOCAP messages on <prefix>/mocap/<id>, from the ground station's
+mocap bridge)."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from .. import frames, keys, wire
+from .base import MocapSource, Pose
+
+log = logging.getLogger("companion.mocap")
+
+
+class SimMocap(MocapSource):
+    """Poses read from a SimVehicle at the moment they are asked for (with the
+    plant's mocap noise and latency). ``stop()`` / ``resume()`` simulate the
+    cameras losing the rigid body."""
+
+    def __init__(self, vehicle, clock=time.time):
+        self.vehicle = vehicle
+        self.clock = clock
+        self.running = True
+
+    async def start(self) -> None:
+        pass
+
+    async def close(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        self.running = False
+
+    def resume(self) -> None:
+        self.running = True
+
+    def latest(self) -> Pose | None:
+        if not self.running:
+            return None
+        t, p, v = self.vehicle.measure()
+        latency = getattr(getattr(self.vehicle.plant, "params", None), "mocap_latency", 0.0)
+        return Pose(t - latency, self.clock(), np.asarray(p, float), np.array([1.0, 0.0, 0.0, 0.0]),
+                    np.asarray(v, float))
+
+
+class ZenohMocap(MocapSource):
+    """MOCAP messages for this agent over the transport, converted to ENU."""
+
+    def __init__(self, transport, prefix: str, agent_id: int, drops: wire.DropCounter, clock=time.time,
+                 future_tolerance: float = 0.05):
+        self.transport = transport
+        self.key = keys.mocap(prefix, agent_id)
+        self.agent_id = agent_id
+        self.drops = drops
+        self.clock = clock
+        self.future_tolerance = future_tolerance
+        self._latest: Pose | None = None
+        self.received = 0
+
+    async def start(self) -> None:
+        self.transport.subscribe(self.key, self._on_sample)
+
+    async def close(self) -> None:
+        pass  # the transport undeclares its subscribers on close
+
+    def _on_sample(self, key: str, payload: bytes, recv_time: float) -> None:
+        msg, reason = wire.safe_decode(wire.Kind.MOCAP, payload, expected_id=keys.agent_id(key), now=recv_time,
+                                       future_tolerance=self.future_tolerance, drops=self.drops)
+        if msg is None:
+            log.debug("mocap message dropped: %s", reason)
+            return
+        if msg.sender != self.agent_id:
+            self.drops.record("id_mismatch")
+            return
+        if self._latest is not None and msg.meas_time <= self._latest.meas_time:
+            self.drops.record("out_of_order")
+            return
+        frame = {wire.Frame.ENU: frames.ENU, wire.Frame.NED: frames.NED,
+                 wire.Frame.OPTITRACK_YUP: frames.OPTITRACK_YUP}[wire.Frame(msg.frame)]
+        self._latest = Pose(msg.meas_time, recv_time, frames.position_to_enu(msg.position, frame),
+                            frames.quaternion_to_enu(msg.quaternion, frame))
+        self.received += 1
+
+    def latest(self) -> Pose | None:
+        return self._latest

@@ -1,0 +1,916 @@
+"""The flight state machine of one vehicle.
+
+The module is pure: no IO, no clocks, no asyncio. The daemon turns what it
+sees into :class:`Event` objects and passes each one to
+:meth:`FlightStateMachine.handle` together with the current time. It gets
+back a :class:`Transition`, or ``None`` when the event means nothing in the
+current phase (the caller logs ``machine.last_ignored``). The daemon then
+runs ``transition.actions`` in order. From then on it commands
+``phase.command`` (an :class:`Output`) continuously. ``machine.output`` is
+the same, except that it is ``STOP`` while the MAVLink link is down in the
+air.
+
+Outputs (continuous, per phase)
+-------------------------------
+``NOTHING``            stream nothing (on the ground)
+``STREAM_HOLD``        stream zero-velocity / position-hold setpoints
+``STREAM_FORMATION``   stream the formation setpoints
+``AUTOPILOT_*``        stream nothing: the autopilot takes off, holds or lands
+``STOP``               stream nothing and command nothing
+``KILL``               the motors are stopped
+
+Streaming is harmless while PX4 is not in OFFBOARD. HOVER streams hold
+setpoints whether PX4 is in OFFBOARD (entered through CmdHold) or in its own
+Hold (after takeoff, mocap recovery or an offboard refusal). The stream is
+what lets START_OFFBOARD succeed.
+
+Actions (one-shot, per transition, run in order)
+------------------------------------------------
+``ARM``                ``vehicle.arm()``
+``AUTOPILOT_TAKEOFF``  ``vehicle.takeoff(altitude)`` (alias ``TAKEOFF``)
+``START_OFFBOARD``     ``vehicle.start_offboard()``. On refusal, send
+                       ``OffboardRefused``.
+``AUTOPILOT_HOLD``     ``vehicle.hold()`` (alias ``HOLD``)
+``AUTOPILOT_LAND``     ``vehicle.land()`` (alias ``LAND``)
+``STOP_OFFBOARD``      ``vehicle.stop_offboard()`` (alias ``STOP``). This
+                       stops the stream and must not change the autopilot
+                       mode. MAVSDK's ``Offboard.stop()`` switches PX4 to
+                       Hold, which in STANDDOWN would fight the pilot.
+``KILL``               ``vehicle.kill()``
+
+Transition table
+----------------
+The machine looks up ``(phase, type(event))``. The first row whose guard
+passes wins. ``(stay)`` keeps the phase: the event is honoured and recorded
+in ``history``. A stay with no actions is reported once per phase. An
+identical repeat returns ``None`` as "already noted", and so does a repeat
+of the event that entered the phase; examples are a breach reported every
+tick, or LinkLost while the link stays down. A pair with no row is ignored:
+the call returns ``None``.
+Phase groups: GROUND = BOOT, CONNECTED, ARMED, LANDED; NOMINAL = TAKEOFF,
+HOVER, FORMATION; CONTROLLED = NOMINAL + HOLD; LANDINGS = LANDING,
+FAILSAFE_LAND; FLYING = CONTROLLED + LANDINGS; WINDING_DOWN = LANDINGS +
+STANDDOWN; AIRBORNE = FLYING + STANDDOWN; ALL. The table is the output of
+:func:`describe_table` from ``TABLE``, and a test checks that the two agree::
+
+    from                           event                          guard             to            actions
+    BOOT                           VehicleConnected                              -> CONNECTED     -
+    CONNECTED                      Armed                                         -> ARMED         -
+    CONNECTED                      CmdTakeoff                     [takeoff_ok]   -> TAKEOFF       ARM AUTOPILOT_TAKEOFF
+    ARMED                          CmdTakeoff                     [takeoff_ok]   -> TAKEOFF       AUTOPILOT_TAKEOFF
+    ARMED                          Disarmed                                      -> CONNECTED     -
+    TAKEOFF                        ReachedAltitude                               -> HOVER         -
+    HOVER                          CmdStart                       [start_ok]     -> FORMATION     START_OFFBOARD
+    FORMATION                      CmdHold                                       -> HOVER         -
+    CONTROLLED                     CmdLand                                       -> LANDING       AUTOPILOT_LAND
+    WINDING_DOWN                   Landed                                        -> LANDED        -
+    LANDED                         Disarmed                                      -> CONNECTED     -
+    FLYING                         Disarmed                                      -> CONNECTED     STOP_OFFBOARD
+    STANDDOWN                      Disarmed                                      -> CONNECTED     -
+    HOVER                          OffboardRefused                               -> (stay)        AUTOPILOT_HOLD
+    FORMATION                      OffboardRefused                               -> HOVER         AUTOPILOT_HOLD
+    CONNECTED,ARMED,LANDED         VehicleLost                                   -> BOOT          -
+    NOMINAL                        MocapLost                                     -> HOLD          AUTOPILOT_HOLD
+    HOLD                           MocapLost                                     -> (stay)        -
+    WINDING_DOWN                   MocapLost                                     -> (stay)        -
+    HOLD                           MocapRecovered                 [mocap_only]   -> HOVER         -
+    HOLD                           MocapRecovered                 [mocap_hold]   -> (stay)        -
+    CONTROLLED                     MocapLostLong                                 -> FAILSAFE_LAND AUTOPILOT_LAND
+    WINDING_DOWN                   MocapLostLong                                 -> (stay)        -
+    NOMINAL                        GeofenceBreach                                -> HOLD          AUTOPILOT_HOLD
+    NOMINAL                        SeparationViolation                           -> HOLD          AUTOPILOT_HOLD
+    NOMINAL                        LoopStalled                                   -> HOLD          AUTOPILOT_HOLD
+    HOLD                           GeofenceBreach                                -> (stay)        -
+    HOLD                           SeparationViolation                           -> (stay)        -
+    HOLD                           LoopStalled                                   -> (stay)        -
+    WINDING_DOWN                   GeofenceBreach                                -> (stay)        -
+    WINDING_DOWN                   SeparationViolation                           -> (stay)        -
+    WINDING_DOWN                   LoopStalled                                   -> (stay)        -
+    HOLD                           HoldTimeout                                   -> FAILSAFE_LAND AUTOPILOT_LAND
+    FLYING                         PilotTakeover                                 -> STANDDOWN     STOP_OFFBOARD
+    STANDDOWN                      PilotTakeover                                 -> (stay)        -
+    FAILSAFE_LAND                  LinkLost|VehicleLost           [link_lost]    -> (stay)        -
+    FLYING                         LinkLost|VehicleLost                          -> FAILSAFE_LAND STOP_OFFBOARD
+    STANDDOWN                      LinkLost|VehicleLost                          -> (stay)        -
+    FAILSAFE_LAND                  LinkRecovered|VehicleConnected [pilot_flying] -> STANDDOWN     -
+    FAILSAFE_LAND                  LinkRecovered|VehicleConnected [link_lost]    -> (stay)        AUTOPILOT_LAND
+    STANDDOWN                      LinkRecovered|VehicleConnected [link_lost]    -> (stay)        -
+    CONTROLLED,LANDING             Error                                         -> FAILSAFE_LAND AUTOPILOT_LAND
+    GROUND,FAILSAFE_LAND,STANDDOWN Error                                         -> (stay)        -
+    CONTROLLED                     Shutdown                                      -> LANDING       AUTOPILOT_LAND
+    GROUND,WINDING_DOWN,KILLED     Shutdown                                      -> (stay)        -
+    ALL                            CmdKill                                       -> KILLED        KILL
+
+Guards:
+
+* ``takeoff_ok``: the altitude is finite and > 0; the link and mocap are not
+  known to be lost; no Shutdown has been received.
+* ``start_ok``: the epoch is finite; mocap is not known to be lost; no
+  Shutdown has been received.
+* ``mocap_only``: MocapLost is the hold's only remaining cause.
+* ``mocap_hold``: MocapLost is one cause among others. The vehicle stays in
+  HOLD for the others.
+* ``link_lost``: the link was lost.
+* ``pilot_flying``: the link was lost, and the recovery event reports
+  ``mode=MANUAL``.
+
+Design choices
+--------------
+* **Failsafes are honoured everywhere in the air.** Every event in
+  :data:`FAILSAFE_EVENTS` has a row for every AIRBORNE phase. No failsafe
+  moves the vehicle to a less safe phase, in the order NOMINAL < HOLD <
+  LANDINGS < STANDDOWN < KILLED. A "(stay)" row means the phase is already
+  at least that safe.
+* **HOLD is the autopilot's own hold** (``vehicle.hold()``). The autopilot
+  has its own estimate, so this is right when mocap is the problem. HOLD
+  records its causes. MocapRecovered returns to HOVER only when MocapLost
+  was the only cause, and never straight back to FORMATION: the ground must
+  START again. HoldTimeout lands whatever the cause. Given
+  ``hold_before_land``, :meth:`FlightStateMachine.tick` raises HoldTimeout
+  itself. Its clock starts at the first cause other than MocapLost
+  (geofence, separation, loop stall). A mocap-only hold escalates through
+  MocapLostLong instead.
+* **Link lost in the air** goes to FAILSAFE_LAND with ``STOP_OFFBOARD``, and
+  ``output`` is ``STOP`` for as long as the link is down. Nothing the daemon
+  sends can arrive, so PX4's own failsafes (offboard loss, datalink loss)
+  act. The phase records the intent to land. On LinkRecovered (or
+  VehicleConnected) the machine issues LAND again, unless the event reports
+  ``mode=MANUAL``: a pilot took over meanwhile, and the machine stands down.
+* **STANDDOWN** (a pilot or PX4 took over) issues no action except KILL and
+  never fights. Only Landed (to LANDED), Disarmed (to CONNECTED) or CmdKill
+  end it. ``wants_exit`` stays False while the vehicle flies, because the
+  daemon may be what forwards mocap to PX4.
+* **Error in the air** lands once (FAILSAFE_LAND, AUTOPILOT_LAND). An Error
+  in FAILSAFE_LAND issues nothing new, so a failing ``land()`` cannot cause
+  a retry loop. On the ground an Error is recorded and nothing changes.
+* **Shutdown** lands from the CONTROLLED phases and waits in WINDING_DOWN.
+  ``wants_exit`` becomes True once the phase is not airborne (KILLED counts
+  as not airborne). After a Shutdown, CmdTakeoff and CmdStart are refused.
+* **Additions to the brief:**
+  - ARMED -Disarmed-> CONNECTED, because PX4 auto-disarms.
+  - Disarmed in the air -> CONNECTED.
+  - CmdLand is also honoured in TAKEOFF and HOLD.
+  - VehicleLost on the ground -> BOOT.
+  - OffboardRefused is also honoured in FORMATION: the daemon may change the
+    phase before ``start_offboard`` answers.
+  - GeofenceBreach, SeparationViolation and LoopStalled hold from every
+    NOMINAL phase.
+* **Event derivation** is the caller's job. Landed and Disarmed are safe to
+  send from state levels in WINDING_DOWN and LANDED. Use edges elsewhere:
+  right after ARM the telemetry may still read disarmed.
+  :meth:`FlightStateMachine.takeover_suspected` compares the autopilot mode
+  with the last one commanded.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+from companion.vehicle.base import AutopilotMode
+from companion.wire import FlightMode, HealthFlag
+
+__all__ = [
+    "AIRBORNE",
+    "ALL",
+    "ALL_EVENTS",
+    "Action",
+    "Armed",
+    "CONTROLLED",
+    "CmdHold",
+    "CmdKill",
+    "CmdLand",
+    "CmdStart",
+    "CmdTakeoff",
+    "Disarmed",
+    "Error",
+    "Event",
+    "FAILSAFE_EVENTS",
+    "FLYING",
+    "FlightStateMachine",
+    "GROUND",
+    "GUARDS",
+    "GeofenceBreach",
+    "HoldTimeout",
+    "Landed",
+    "LinkLost",
+    "LinkRecovered",
+    "LANDINGS",
+    "LoopStalled",
+    "MocapLost",
+    "MocapLostLong",
+    "MocapRecovered",
+    "NOMINAL",
+    "OffboardRefused",
+    "Output",
+    "Phase",
+    "PilotTakeover",
+    "ReachedAltitude",
+    "Rule",
+    "SeparationViolation",
+    "Shutdown",
+    "TABLE",
+    "Transition",
+    "VehicleConnected",
+    "VehicleLost",
+    "WINDING_DOWN",
+    "describe_table",
+]
+
+
+# --------------------------------------------------------------------------
+# Phases, outputs, actions
+# --------------------------------------------------------------------------
+
+
+class Output(enum.Enum):
+    """What the daemon commands for as long as a phase lasts."""
+
+    NOTHING = "nothing"  # no setpoints (on the ground)
+    STREAM_HOLD = "stream_hold"  # stream zero-velocity (position-hold) setpoints
+    STREAM_FORMATION = "stream_formation"  # stream the formation setpoints
+    AUTOPILOT_TAKEOFF = "autopilot_takeoff"
+    AUTOPILOT_LAND = "autopilot_land"
+    AUTOPILOT_HOLD = "autopilot_hold"
+    STOP = "stop"  # stop streaming; command nothing
+    KILL = "kill"
+
+    @property
+    def streams(self) -> bool:
+        return self in (Output.STREAM_HOLD, Output.STREAM_FORMATION)
+
+
+class Action(enum.Enum):
+    """One-shot vehicle commands carried by a transition (run in order).
+
+    ``TAKEOFF``, ``HOLD``, ``LAND`` and ``STOP`` are aliases of the
+    ``AUTOPILOT_*`` / ``STOP_OFFBOARD`` members (the same objects).
+    """
+
+    ARM = "arm"  # vehicle.arm()
+    AUTOPILOT_TAKEOFF = "takeoff"  # vehicle.takeoff(altitude)
+    START_OFFBOARD = "start_offboard"  # vehicle.start_offboard(); refusal -> OffboardRefused
+    AUTOPILOT_HOLD = "hold"  # vehicle.hold()
+    AUTOPILOT_LAND = "land"  # vehicle.land()
+    STOP_OFFBOARD = "stop_offboard"  # vehicle.stop_offboard(): stop streaming, change no mode
+    KILL = "kill"  # vehicle.kill()
+    TAKEOFF = "takeoff"
+    HOLD = "hold"
+    LAND = "land"
+    STOP = "stop_offboard"
+
+
+class Phase(enum.Enum):
+    BOOT = "boot"
+    CONNECTED = "connected"
+    ARMED = "armed"
+    TAKEOFF = "takeoff"
+    HOVER = "hover"
+    FORMATION = "formation"
+    LANDING = "landing"
+    LANDED = "landed"
+    HOLD = "hold"  # failsafe: the autopilot holds in place
+    FAILSAFE_LAND = "failsafe_land"
+    STANDDOWN = "standdown"  # a pilot or PX4 took over: command nothing
+    KILLED = "killed"
+
+    @property
+    def flight_mode(self) -> FlightMode:
+        return _FLIGHT_MODE[self]
+
+    @property
+    def command(self) -> Output:
+        return _COMMAND[self]
+
+    @property
+    def output(self) -> Output:
+        """Alias of :attr:`command`."""
+        return _COMMAND[self]
+
+    @property
+    def is_airborne(self) -> bool:
+        """The vehicle may be off the ground and under some control (KILLED is not)."""
+        return self in AIRBORNE
+
+    @property
+    def is_terminal(self) -> bool:
+        return self is Phase.KILLED
+
+
+P = Phase
+
+_FLIGHT_MODE: Final[dict[Phase, FlightMode]] = {
+    P.BOOT: FlightMode.UNKNOWN,
+    P.CONNECTED: FlightMode.IDLE,
+    P.ARMED: FlightMode.IDLE,  # still on the ground
+    P.TAKEOFF: FlightMode.TAKING_OFF,
+    P.HOVER: FlightMode.HOLD,
+    P.FORMATION: FlightMode.FORMATION,
+    P.LANDING: FlightMode.LANDING,
+    P.LANDED: FlightMode.LANDED,
+    P.HOLD: FlightMode.FAILSAFE,
+    P.FAILSAFE_LAND: FlightMode.FAILSAFE,
+    P.STANDDOWN: FlightMode.FAILSAFE,
+    P.KILLED: FlightMode.KILLED,
+}
+
+_COMMAND: Final[dict[Phase, Output]] = {
+    P.BOOT: Output.NOTHING,
+    P.CONNECTED: Output.NOTHING,
+    P.ARMED: Output.NOTHING,
+    P.TAKEOFF: Output.AUTOPILOT_TAKEOFF,
+    P.HOVER: Output.STREAM_HOLD,
+    P.FORMATION: Output.STREAM_FORMATION,
+    P.LANDING: Output.AUTOPILOT_LAND,
+    P.LANDED: Output.NOTHING,
+    P.HOLD: Output.AUTOPILOT_HOLD,
+    P.FAILSAFE_LAND: Output.AUTOPILOT_LAND,
+    P.STANDDOWN: Output.STOP,
+    P.KILLED: Output.KILL,
+}
+
+ALL: Final = frozenset(Phase)
+GROUND: Final = frozenset({P.BOOT, P.CONNECTED, P.ARMED, P.LANDED})
+NOMINAL: Final = frozenset({P.TAKEOFF, P.HOVER, P.FORMATION})
+CONTROLLED: Final = NOMINAL | {P.HOLD}
+LANDINGS: Final = frozenset({P.LANDING, P.FAILSAFE_LAND})
+FLYING: Final = CONTROLLED | LANDINGS
+AIRBORNE: Final = FLYING | {P.STANDDOWN}
+#: Landing, or handed to a pilot / PX4: hold-level failsafes change nothing here.
+WINDING_DOWN: Final = LANDINGS | {P.STANDDOWN}
+
+_GROUP_NAMES: Final = {
+    ALL: "ALL",
+    AIRBORNE: "AIRBORNE",
+    FLYING: "FLYING",
+    CONTROLLED: "CONTROLLED",
+    GROUND: "GROUND",
+    NOMINAL: "NOMINAL",
+    LANDINGS: "LANDINGS",
+    WINDING_DOWN: "WINDING_DOWN",
+}
+
+
+# --------------------------------------------------------------------------
+# Events
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Event:
+    """Base class of every event; subclasses carry their payload."""
+
+    def describe(self) -> str:
+        fields = ", ".join(f"{k}={v!r}" for k, v in vars(self).items() if v not in (None, ""))
+        return f"{type(self).__name__}({fields})" if fields else type(self).__name__
+
+
+@dataclass(frozen=True)
+class VehicleConnected(Event):
+    mode: AutopilotMode | None = None  # the autopilot mode on (re)connection, if known
+
+
+@dataclass(frozen=True)
+class VehicleLost(Event):
+    pass
+
+
+@dataclass(frozen=True)
+class Armed(Event):
+    pass
+
+
+@dataclass(frozen=True)
+class Disarmed(Event):
+    pass
+
+
+@dataclass(frozen=True)
+class CmdTakeoff(Event):
+    altitude: float
+
+
+@dataclass(frozen=True)
+class ReachedAltitude(Event):
+    pass
+
+
+@dataclass(frozen=True)
+class CmdStart(Event):
+    epoch: float  # swarm-clock time the formation's t = 0 refers to
+
+
+@dataclass(frozen=True)
+class CmdLand(Event):
+    pass
+
+
+@dataclass(frozen=True)
+class CmdKill(Event):
+    pass
+
+
+@dataclass(frozen=True)
+class CmdHold(Event):
+    pass
+
+
+@dataclass(frozen=True)
+class Landed(Event):
+    pass
+
+
+@dataclass(frozen=True)
+class MocapLost(Event):
+    """No pose for ``mocap_timeout``."""
+
+
+@dataclass(frozen=True)
+class MocapRecovered(Event):
+    pass
+
+
+@dataclass(frozen=True)
+class MocapLostLong(Event):
+    """No pose for ``mocap_land_after``."""
+
+
+@dataclass(frozen=True)
+class GeofenceBreach(Event):
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class HoldTimeout(Event):
+    """``hold_before_land`` elapsed in HOLD."""
+
+
+@dataclass(frozen=True)
+class PilotTakeover(Event):
+    mode: AutopilotMode | None = None  # the mode seen instead of the commanded one
+
+
+@dataclass(frozen=True)
+class LinkLost(Event):
+    """The MAVLink link to the autopilot is down."""
+
+
+@dataclass(frozen=True)
+class LinkRecovered(Event):
+    mode: AutopilotMode | None = None  # the autopilot mode seen on recovery, if known
+
+
+@dataclass(frozen=True)
+class LoopStalled(Event):
+    pass
+
+
+@dataclass(frozen=True)
+class Shutdown(Event):
+    """SIGTERM / SIGINT."""
+
+
+@dataclass(frozen=True)
+class Error(Event):
+    """An unexpected exception in the control path."""
+
+    text: str = ""
+
+
+@dataclass(frozen=True)
+class OffboardRefused(Event):
+    text: str = ""
+
+
+@dataclass(frozen=True)
+class SeparationViolation(Event):
+    detail: str = ""
+
+
+ALL_EVENTS: Final[tuple[type[Event], ...]] = (
+    VehicleConnected, VehicleLost, Armed, Disarmed, CmdTakeoff, ReachedAltitude, CmdStart, CmdLand,
+    CmdKill, CmdHold, Landed, MocapLost, MocapRecovered, MocapLostLong, GeofenceBreach, HoldTimeout,
+    PilotTakeover, LinkLost, LinkRecovered, LoopStalled, Shutdown, Error, OffboardRefused,
+    SeparationViolation,
+)
+
+#: Honoured (never ignored) in every airborne phase.
+FAILSAFE_EVENTS: Final[tuple[type[Event], ...]] = (
+    MocapLost, MocapLostLong, GeofenceBreach, SeparationViolation, PilotTakeover, LinkLost, VehicleLost,
+    LoopStalled, Error, Shutdown, CmdKill,
+)
+
+#: Events that put the vehicle into HOLD; their class name is recorded as a hold cause.
+_HOLD_CAUSES: Final = (MocapLost, GeofenceBreach, SeparationViolation, LoopStalled)
+
+
+# --------------------------------------------------------------------------
+# The table
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Rule:
+    src: frozenset[Phase]
+    events: tuple[type[Event], ...]
+    dst: Phase | None  # None: stay in the current phase
+    actions: tuple[Action, ...] = ()
+    guard: str | None = None  # a key of GUARDS
+
+
+def _rule(src: Iterable[Phase] | Phase, events, dst: Phase | None, *actions: Action,
+          guard: str | None = None) -> Rule:
+    src = frozenset([src]) if isinstance(src, Phase) else frozenset(src)
+    events = events if isinstance(events, tuple) else (events,)
+    return Rule(src, events, dst, tuple(actions), guard)
+
+
+A = Action
+_HOLD_TRIGGERS = (GeofenceBreach, SeparationViolation, LoopStalled)
+_LOSSES = (LinkLost, VehicleLost)
+_RECOVERIES = (LinkRecovered, VehicleConnected)
+
+TABLE: Final[tuple[Rule, ...]] = (
+    # ---- normal flight
+    _rule(P.BOOT, VehicleConnected, P.CONNECTED),
+    _rule(P.CONNECTED, Armed, P.ARMED),
+    _rule(P.CONNECTED, CmdTakeoff, P.TAKEOFF, A.ARM, A.AUTOPILOT_TAKEOFF, guard="takeoff_ok"),
+    _rule(P.ARMED, CmdTakeoff, P.TAKEOFF, A.AUTOPILOT_TAKEOFF, guard="takeoff_ok"),
+    _rule(P.ARMED, Disarmed, P.CONNECTED),
+    _rule(P.TAKEOFF, ReachedAltitude, P.HOVER),
+    _rule(P.HOVER, CmdStart, P.FORMATION, A.START_OFFBOARD, guard="start_ok"),
+    _rule(P.FORMATION, CmdHold, P.HOVER),
+    _rule(CONTROLLED, CmdLand, P.LANDING, A.AUTOPILOT_LAND),
+    _rule(WINDING_DOWN, Landed, P.LANDED),
+    _rule(P.LANDED, Disarmed, P.CONNECTED),
+    _rule(FLYING, Disarmed, P.CONNECTED, A.STOP_OFFBOARD),
+    _rule(P.STANDDOWN, Disarmed, P.CONNECTED),
+    _rule(P.HOVER, OffboardRefused, None, A.AUTOPILOT_HOLD),
+    _rule(P.FORMATION, OffboardRefused, P.HOVER, A.AUTOPILOT_HOLD),
+    _rule({P.CONNECTED, P.ARMED, P.LANDED}, VehicleLost, P.BOOT),
+    # ---- failsafes
+    _rule(NOMINAL, MocapLost, P.HOLD, A.AUTOPILOT_HOLD),
+    _rule(P.HOLD, MocapLost, None),
+    _rule(WINDING_DOWN, MocapLost, None),
+    _rule(P.HOLD, MocapRecovered, P.HOVER, guard="mocap_only"),
+    _rule(P.HOLD, MocapRecovered, None, guard="mocap_hold"),
+    _rule(CONTROLLED, MocapLostLong, P.FAILSAFE_LAND, A.AUTOPILOT_LAND),
+    _rule(WINDING_DOWN, MocapLostLong, None),
+    *(_rule(NOMINAL, ev, P.HOLD, A.AUTOPILOT_HOLD) for ev in _HOLD_TRIGGERS),
+    *(_rule(P.HOLD, ev, None) for ev in _HOLD_TRIGGERS),
+    *(_rule(WINDING_DOWN, ev, None) for ev in _HOLD_TRIGGERS),
+    _rule(P.HOLD, HoldTimeout, P.FAILSAFE_LAND, A.AUTOPILOT_LAND),
+    _rule(FLYING, PilotTakeover, P.STANDDOWN, A.STOP_OFFBOARD),
+    _rule(P.STANDDOWN, PilotTakeover, None),
+    _rule(P.FAILSAFE_LAND, _LOSSES, None, guard="link_lost"),
+    _rule(FLYING, _LOSSES, P.FAILSAFE_LAND, A.STOP_OFFBOARD),
+    _rule(P.STANDDOWN, _LOSSES, None),
+    _rule(P.FAILSAFE_LAND, _RECOVERIES, P.STANDDOWN, guard="pilot_flying"),
+    _rule(P.FAILSAFE_LAND, _RECOVERIES, None, A.AUTOPILOT_LAND, guard="link_lost"),
+    _rule(P.STANDDOWN, _RECOVERIES, None, guard="link_lost"),
+    _rule(CONTROLLED | {P.LANDING}, Error, P.FAILSAFE_LAND, A.AUTOPILOT_LAND),
+    _rule(GROUND | {P.FAILSAFE_LAND, P.STANDDOWN}, Error, None),
+    _rule(CONTROLLED, Shutdown, P.LANDING, A.AUTOPILOT_LAND),
+    _rule(GROUND | WINDING_DOWN | {P.KILLED}, Shutdown, None),
+    _rule(ALL, CmdKill, P.KILLED, A.KILL),
+)
+
+
+def _index(table: Iterable[Rule]) -> dict[tuple[Phase, type[Event]], tuple[Rule, ...]]:
+    out: dict[tuple[Phase, type[Event]], list[Rule]] = {}
+    for rule in table:
+        for phase in rule.src:
+            for ev in rule.events:
+                out.setdefault((phase, ev), []).append(rule)
+    return {k: tuple(v) for k, v in out.items()}
+
+
+_INDEX: Final = _index(TABLE)
+
+
+def _phases_name(phases: frozenset[Phase]) -> str:
+    if phases in _GROUP_NAMES:
+        return _GROUP_NAMES[phases]
+    parts, rest = [], set(phases)
+    for group, name in sorted(_GROUP_NAMES.items(), key=lambda kv: -len(kv[0])):
+        if group <= rest and len(group) > 1:
+            parts.append(name)
+            rest -= group
+    parts += [p.name for p in Phase if p in rest]
+    return ",".join(parts)
+
+
+def describe_table(table: Iterable[Rule] = TABLE) -> list[str]:
+    """One line per rule: from, event(s), [guard], -> to, actions (as in the module docstring)."""
+    lines = []
+    for r in table:
+        events = "|".join(e.__name__ for e in r.events)
+        guard = f"[{r.guard}]" if r.guard else ""
+        dst = r.dst.name if r.dst else "(stay)"
+        actions = " ".join(a.name for a in r.actions) or "-"
+        lines.append(f"{_phases_name(r.src):<30} {events:<30} {guard:<14} -> {dst:<13} {actions}")
+    return lines
+
+
+# --------------------------------------------------------------------------
+# Transitions and the machine
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Transition:
+    source: Phase
+    target: Phase
+    reason: str
+    actions: list[Action] = field(default_factory=list)
+    event: Event | None = None
+    time: float = math.nan
+
+    @property
+    def from_(self) -> Phase:
+        return self.source
+
+    @property
+    def to(self) -> Phase:
+        return self.target
+
+    @property
+    def changed(self) -> bool:
+        return self.source is not self.target
+
+
+# Guards: (machine, event) -> None when the rule applies, else why not.
+Guard = Callable[["FlightStateMachine", Event], "str | None"]
+
+
+def _takeoff_ok(sm: FlightStateMachine, ev: Event) -> str | None:
+    alt = getattr(ev, "altitude", math.nan)
+    if sm.exit_requested:
+        return "shutting down"
+    if isinstance(alt, bool) or not isinstance(alt, (int, float)) or not (math.isfinite(alt) and alt > 0):
+        return f"takeoff altitude must be finite and > 0, got {alt!r}"
+    if sm.link_ok is False:
+        return "the MAVLink link is down"
+    if sm.mocap_ok is False:
+        return "mocap is lost"
+    return None
+
+
+def _start_ok(sm: FlightStateMachine, ev: Event) -> str | None:
+    epoch = getattr(ev, "epoch", math.nan)
+    if sm.exit_requested:
+        return "shutting down"
+    if isinstance(epoch, bool) or not isinstance(epoch, (int, float)) or not math.isfinite(epoch):
+        return f"formation epoch must be finite, got {epoch!r}"
+    if sm.mocap_ok is False:
+        return "mocap is lost"
+    return None
+
+
+def _mocap_only(sm: FlightStateMachine, ev: Event) -> str | None:
+    return None if sm.hold_causes == {"MocapLost"} else f"holding for {sorted(sm.hold_causes)}"
+
+
+def _mocap_hold(sm: FlightStateMachine, ev: Event) -> str | None:
+    return None if "MocapLost" in sm.hold_causes else "the hold was not entered for mocap"
+
+
+def _link_lost(sm: FlightStateMachine, ev: Event) -> str | None:
+    return None if sm.link_ok is False else "the link was not lost"
+
+
+def _pilot_flying(sm: FlightStateMachine, ev: Event) -> str | None:
+    if sm.link_ok is not False:
+        return "the link was not lost"
+    return None if getattr(ev, "mode", None) == AutopilotMode.MANUAL else "no pilot mode reported"
+
+
+GUARDS: Final[dict[str, Guard]] = {
+    "takeoff_ok": _takeoff_ok,
+    "start_ok": _start_ok,
+    "mocap_only": _mocap_only,
+    "mocap_hold": _mocap_hold,
+    "link_lost": _link_lost,
+    "pilot_flying": _pilot_flying,
+}
+
+#: The autopilot modes acceptable after each commanded action (UNKNOWN is always accepted).
+_EXPECTED_MODES: Final[dict[AutopilotMode, frozenset[AutopilotMode]]] = {
+    AutopilotMode.TAKEOFF: frozenset({AutopilotMode.TAKEOFF, AutopilotMode.HOLD}),  # PX4 holds when done
+    AutopilotMode.OFFBOARD: frozenset({AutopilotMode.OFFBOARD}),
+    AutopilotMode.HOLD: frozenset({AutopilotMode.HOLD}),
+    AutopilotMode.LAND: frozenset({AutopilotMode.LAND}),
+}
+
+_COMMANDED_BY: Final[dict[Action, AutopilotMode | None]] = {
+    A.AUTOPILOT_TAKEOFF: AutopilotMode.TAKEOFF,
+    A.START_OFFBOARD: AutopilotMode.OFFBOARD,
+    A.AUTOPILOT_HOLD: AutopilotMode.HOLD,
+    A.AUTOPILOT_LAND: AutopilotMode.LAND,
+    A.STOP_OFFBOARD: None,
+    A.KILL: None,
+}
+
+
+class FlightStateMachine:
+    """One vehicle's flight phase. See the module docstring for the table.
+
+    ``hold_before_land``: when given, :meth:`tick` raises HoldTimeout that
+    many seconds after a HOLD gains its first cause other than MocapLost.
+    ``history_limit`` bounds ``history`` (the oldest transitions are dropped).
+    """
+
+    def __init__(self, hold_before_land: float | None = None, history_limit: int = 1000) -> None:
+        if hold_before_land is not None and not (math.isfinite(hold_before_land) and hold_before_land > 0):
+            raise ValueError(f"hold_before_land must be finite and > 0, got {hold_before_land!r}")
+        self.hold_before_land = hold_before_land
+        self.history_limit = max(1, int(history_limit))
+        self.phase: Phase = Phase.BOOT
+        self.history: list[Transition] = []
+        self.since: float = math.nan  # time of the last phase change
+        # facts, updated by every event of their kind (None: not known yet)
+        self.link_ok: bool | None = None
+        self.mocap_ok: bool | None = None
+        self.exit_requested = False
+        self.last_error: str | None = None
+        self.offboard_refusal: str | None = None
+        self.last_ignored: str | None = None
+        # flight context
+        self.takeoff_altitude: float | None = None
+        self.epoch: float | None = None  # of the formation in progress (None outside FORMATION)
+        self.hold_causes: set[str] = set()
+        self.hold_since: float | None = None
+        self.hold_deadline: float | None = None
+        self.commanded: AutopilotMode | None = None  # the last autopilot mode we asked for
+        self.commanded_at: float = math.nan
+        # (event type, hold causes) already reported in this phase: a no-op repeat returns None
+        self._noted: set[tuple[type[Event], frozenset[str]]] = set()
+
+    @classmethod
+    def from_config(cls, safety: Any, **kwargs: Any) -> FlightStateMachine:
+        """From a ``SafetyConfig`` (uses ``hold_before_land``)."""
+        return cls(hold_before_land=safety.hold_before_land, **kwargs)
+
+    # ---------------------------------------------------------------- queries
+
+    @property
+    def is_airborne(self) -> bool:
+        return self.phase.is_airborne
+
+    @property
+    def is_terminal(self) -> bool:
+        return self.phase.is_terminal
+
+    @property
+    def wants_exit(self) -> bool:
+        """A Shutdown was received and the vehicle is not (or no longer) airborne."""
+        return self.exit_requested and not self.phase.is_airborne
+
+    @property
+    def link_lost(self) -> bool:
+        """The MAVLink link is known to be down."""
+        return self.link_ok is False
+
+    @property
+    def flight_mode(self) -> FlightMode:
+        return self.phase.flight_mode
+
+    @property
+    def output(self) -> Output:
+        """What to command now: the phase's command, or STOP while the link is down in the air."""
+        if self.phase.is_airborne and self.link_ok is False:
+            return Output.STOP
+        return self.phase.command
+
+    @property
+    def health_flags(self) -> HealthFlag:
+        flags = HealthFlag.NONE
+        if self.mocap_ok is False:
+            flags |= HealthFlag.MOCAP_STALE
+        if self.link_ok is False:
+            flags |= HealthFlag.PX4_LINK_LOST
+        if self.phase is Phase.HOLD and "GeofenceBreach" in self.hold_causes:
+            flags |= HealthFlag.GEOFENCE_BREACH
+        return flags
+
+    @property
+    def expected_modes(self) -> frozenset[AutopilotMode] | None:
+        """Autopilot modes consistent with what we commanded; None: nothing to check."""
+        if not self.phase.is_airborne or self.phase is Phase.STANDDOWN or self.link_ok is False:
+            return None
+        if self.commanded is None:
+            return None
+        return _EXPECTED_MODES[self.commanded]
+
+    def takeover_suspected(self, mode: AutopilotMode | str, now: float, settle: float = 1.0) -> bool:
+        """True when ``mode`` contradicts what we commanded at least ``settle`` s ago.
+
+        UNKNOWN (or an unparseable mode) never counts. The caller debounces
+        this and then sends ``PilotTakeover(mode)``.
+        """
+        expected = self.expected_modes
+        try:
+            mode = AutopilotMode(mode)
+        except ValueError:
+            return False
+        if expected is None or mode is AutopilotMode.UNKNOWN or mode in expected:
+            return False
+        return not (now - self.commanded_at < settle)
+
+    # ---------------------------------------------------------------- events
+
+    def handle(self, event: Event, now: float) -> Transition | None:
+        """Apply ``event`` at time ``now``. Returns the transition, or None if ignored."""
+        if not isinstance(event, Event):
+            raise TypeError(f"expected an Event, got {type(event).__name__}")
+        src = self.phase
+        rule, why_not = None, []
+        for candidate in _INDEX.get((src, type(event)), ()):
+            refusal = GUARDS[candidate.guard](self, event) if candidate.guard else None
+            if refusal is None:
+                rule = candidate
+                break
+            why_not.append(f"{candidate.guard}: {refusal}")
+        self._record_facts(event)
+        if rule is None:
+            why = "; ".join(why_not) or "not valid in this phase"
+            self.last_ignored = f"{event.describe()} ignored in {src.name}: {why}"
+            return None
+        dst = rule.dst or src
+        if rule.dst is None and not rule.actions:
+            key = (type(event), frozenset(self.hold_causes))
+            if key in self._noted:
+                self.last_ignored = f"{event.describe()} in {src.name}: already noted, nothing to do"
+                return None
+            self._noted.add(key)
+        self._update_context(event, src, dst, now)
+        actions = list(rule.actions)
+        for act in actions:
+            if act in _COMMANDED_BY:
+                self.commanded = _COMMANDED_BY[act]
+                self.commanded_at = now
+        if dst in GROUND or dst is Phase.KILLED:
+            self.commanded = None
+        reason = f"{event.describe()} in {src.name}"
+        if rule.guard:
+            reason += f" [{rule.guard}]"
+        if dst is Phase.HOLD:
+            reason += f"; holding for {', '.join(sorted(self.hold_causes)) or 'nothing'}"
+        transition = Transition(src, dst, reason, actions, event, now)
+        if dst is not src:
+            self.since = now
+            # the event that brought us here, repeated, is nothing new
+            self._noted = {(type(event), frozenset(self.hold_causes))}
+        self.phase = dst
+        self.history.append(transition)
+        if len(self.history) > self.history_limit:
+            del self.history[: len(self.history) - self.history_limit]
+        return transition
+
+    def tick(self, now: float) -> Transition | None:
+        """Time-driven events: HoldTimeout once the hold deadline has passed."""
+        if self.phase is Phase.HOLD and self.hold_deadline is not None and now >= self.hold_deadline:
+            return self.handle(HoldTimeout(), now)
+        return None
+
+    # ---------------------------------------------------------------- internals
+
+    def _record_facts(self, event: Event) -> None:
+        if isinstance(event, (MocapLost, MocapLostLong)):
+            self.mocap_ok = False
+        elif isinstance(event, MocapRecovered):
+            self.mocap_ok = True
+        elif isinstance(event, (LinkLost, VehicleLost)):
+            self.link_ok = False
+        elif isinstance(event, (LinkRecovered, VehicleConnected)):
+            self.link_ok = True
+        elif isinstance(event, Shutdown):
+            self.exit_requested = True
+        elif isinstance(event, Error):
+            self.last_error = event.text or "error"
+        elif isinstance(event, OffboardRefused):
+            self.offboard_refusal = event.text or "refused"
+
+    def _update_context(self, event: Event, src: Phase, dst: Phase, now: float) -> None:
+        if isinstance(event, CmdTakeoff):
+            self.takeoff_altitude = float(event.altitude)
+        elif isinstance(event, CmdStart):
+            self.epoch = float(event.epoch)
+            self.offboard_refusal = None
+        if dst is Phase.HOLD:
+            if src is not Phase.HOLD:
+                self.hold_causes, self.hold_since, self.hold_deadline = set(), now, None
+            if isinstance(event, _HOLD_CAUSES):
+                cause = type(event).__name__
+                self.hold_causes.add(cause)
+                if cause != "MocapLost" and self.hold_deadline is None and self.hold_before_land is not None:
+                    self.hold_deadline = now + self.hold_before_land
+            elif isinstance(event, MocapRecovered):
+                self.hold_causes.discard("MocapLost")
+        elif src is Phase.HOLD:
+            self.hold_causes, self.hold_since, self.hold_deadline = set(), None, None
+        if dst is not Phase.FORMATION and src is Phase.FORMATION:
+            self.epoch = None

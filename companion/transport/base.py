@@ -1,0 +1,55 @@
+"""The transport interface: one small class per link, as every driver sees it.
+
+A transport moves opaque byte payloads under key expressions. Handlers run
+in the asyncio loop's thread (the driver bridges from its own threads with
+``loop.call_soon_threadsafe``), receive ``(key, payload, receive_time)`` with
+receive_time on the swarm clock (``time.time()``), and must not block.
+``close()`` undeclares everything and must always be called (a zenoh
+subscriber with a Python callback left declared hangs the process at exit).
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Callable
+
+Handler = Callable[[str, bytes, float], None]
+QueryHandler = Callable[[str, bytes], bytes | None]
+
+
+class Transport(abc.ABC):
+    @abc.abstractmethod
+    async def start(self) -> None:
+        """Open the session; raise TransportError with a clear message on failure."""
+
+    @abc.abstractmethod
+    async def close(self) -> None:
+        """Undeclare every subscriber/queryable and close the session. Idempotent."""
+
+    @abc.abstractmethod
+    def publish(self, key: str, payload: bytes) -> None:
+        """Send without blocking; never raises on network trouble (counted, logged)."""
+
+    @abc.abstractmethod
+    def subscribe(self, key_expr: str, handler: Handler) -> None:
+        """Call handler(key, payload, receive_time) in the loop thread for each sample."""
+
+    @abc.abstractmethod
+    def declare_queryable(self, key: str, handler: QueryHandler) -> None:
+        """Answer queries on key with handler(key, payload) -> reply payload (or None: no reply).
+        The handler may run in a transport thread: keep it fast and thread-safe."""
+
+    @abc.abstractmethod
+    async def query(self, key_expr: str, payload: bytes, timeout: float) -> list[tuple[str, bytes]]:
+        """Send a query and collect (key, reply payload) pairs until timeout or all replies are in."""
+
+    async def __aenter__(self):
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc):
+        await self.close()
+
+
+class TransportError(RuntimeError):
+    """The transport could not be opened or used; the message says why."""

@@ -1,0 +1,188 @@
+"""The local multi-process harness: a whole swarm of real daemons on this machine.
+
+    sim-harness swarm --config FILE --out DIR [--duration S]
+
+Starts a zenoh router (``python -m companion.transport.router``) on a free
+loopback port, one ``companion --id i`` process per agent on the sim vehicle
+(each with its own in-process plant and mocap), then flies the mission from
+the ground like an operator: takeoff, wait for every agent to hover, start
+with a common epoch, fly ``duration`` seconds of formation, land, SIGTERM.
+Leaves DIR/swarm.yaml (the derived config), DIR/agent<i>.log, the flight
+records in DIR/records/ and, with figures, DIR/figures/.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from companion import wire
+from companion.config import SwarmConfig
+from companion.ctl import SwarmView, send, start_epoch, watch
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def derive_config(cfg: SwarmConfig, out: Path, port: int) -> Path:
+    """The config every process of the harness reads: client mode to the local
+    router, sim vehicles and mocap, records under out/records."""
+    data = cfg.model_dump(mode="json", exclude_none=True)
+    data["transport"] = {**data.get("transport", {}), "mode": "client",
+                         "connect": [f"tcp/127.0.0.1:{port}"], "listen": []}
+    data["vehicle"] = {**data.get("vehicle", {}), "driver": "sim"}
+    for a in data["agents"]:
+        a.get("vehicle", {}).pop("driver", None)
+        a.get("vehicle", {}).pop("connection", None)
+    data["mocap"] = {**data.get("mocap", {}), "driver": "sim"}
+    data["logging"] = {**data.get("logging", {}), "record": True, "record_dir": str(out / "records")}
+    path = out / "swarm.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+class Swarm:
+    """Processes of one harness run; ``close()`` always ends every one of them."""
+
+    def __init__(self, cfg: SwarmConfig, out: Path, *, python: str = sys.executable, env: dict | None = None):
+        self.cfg = cfg
+        self.out = out
+        out.mkdir(parents=True, exist_ok=True)
+        self.port = free_port()
+        self.config_path = derive_config(cfg, out, self.port)
+        self.python = python
+        self.env = {**os.environ, **(env or {})}
+        self.router: subprocess.Popen | None = None
+        self.agents: dict[int, subprocess.Popen] = {}
+        self._logs = []
+
+    def connect(self) -> list[str]:
+        return [f"tcp/127.0.0.1:{self.port}"]
+
+    def start(self, ids=None) -> None:
+        log = open(self.out / "router.log", "w")
+        self._logs.append(log)
+        self.router = subprocess.Popen([self.python, "-m", "companion.transport.router", "--listen",
+                                        f"tcp/127.0.0.1:{self.port}"], stdout=log, stderr=subprocess.STDOUT,
+                                       env=self.env)
+        _wait_port(self.port, 10.0)
+        for i in ids or [a.id for a in self.cfg.agents]:
+            self.start_agent(i)
+
+    def start_agent(self, i: int) -> subprocess.Popen:
+        log = open(self.out / f"agent{i}.log", "w")
+        self._logs.append(log)
+        p = subprocess.Popen([self.python, "-m", "companion.cli", "--id", str(i), "--config", str(self.config_path)],
+                             stdout=log, stderr=subprocess.STDOUT, env=self.env)
+        self.agents[i] = p
+        return p
+
+    async def command(self, command: wire.Command, **kw) -> None:
+        await send(self.load(), command, connect=self.connect(), **kw)
+
+    def load(self) -> SwarmConfig:
+        from companion.config import load_config
+
+        return load_config(self.config_path)
+
+    async def wait_for(self, predicate, timeout: float, poll: float = 1.0) -> SwarmView:
+        """Listen until predicate(view) holds; raise TimeoutError with what was seen."""
+        end = time.time() + timeout
+        view = None
+        while time.time() < end:
+            view = await watch(self.load(), poll, connect=self.connect())
+            if predicate(view):
+                return view
+        seen = {} if view is None else {j: wire.FlightMode(s.mode).name for j, (s, _) in view.states.items()}
+        raise TimeoutError(f"timed out after {timeout:.0f} s; agents seen: {seen}")
+
+    def signal_all(self, sig=signal.SIGTERM) -> None:
+        for p in self.agents.values():
+            if p.poll() is None:
+                p.send_signal(sig)
+
+    def wait_exit(self, timeout: float) -> dict[int, int | None]:
+        end = time.time() + timeout
+        for p in self.agents.values():
+            try:
+                p.wait(max(0.1, end - time.time()))
+            except subprocess.TimeoutExpired:
+                pass
+        return {i: p.poll() for i, p in self.agents.items()}
+
+    def close(self) -> None:
+        for p in list(self.agents.values()) + ([self.router] if self.router else []):
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+        for f in self._logs:
+            f.close()
+
+    def records(self) -> list[Path]:
+        return sorted((self.out / "records").glob("*.mcap"))
+
+
+def _wait_port(port: int, timeout: float) -> None:
+    end = time.time() + timeout
+    while time.time() < end:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise TimeoutError(f"the zenoh router did not listen on port {port} within {timeout:.0f} s")
+
+
+def in_mode(*modes):
+    names = {m.name for m in modes}
+    return lambda view: len(view.states) == view.cfg.n and all(
+        wire.FlightMode(s.mode).name in names for s, _ in view.states.values())
+
+
+async def mission(swarm: Swarm, duration: float, *, lead: float = 2.0, timeout: float = 60.0) -> dict:
+    """Takeoff, hover, start, formation for ``duration`` s, land; returns timings."""
+    F = wire.FlightMode
+    t0 = time.time()
+    await swarm.wait_for(lambda v: len(v.states) == v.cfg.n, timeout)
+    await swarm.command(wire.Command.TAKEOFF, arg=swarm.cfg.vehicle.takeoff_altitude)
+    await swarm.wait_for(in_mode(F.HOLD), timeout)
+    epoch = start_epoch(swarm.cfg.T, lead, time.time())
+    await swarm.command(wire.Command.START, epoch=epoch)
+    await swarm.wait_for(in_mode(F.FORMATION), timeout)
+    await asyncio.sleep(max(0.0, epoch + duration - time.time()))
+    await swarm.command(wire.Command.LAND)
+    await swarm.wait_for(in_mode(F.LANDED, F.IDLE), timeout)
+    return {"epoch": epoch, "k0": int(epoch / swarm.cfg.T + 1e-9), "elapsed": time.time() - t0}
+
+
+def run(cfg: SwarmConfig, out: Path, duration: float, figures: bool = True) -> dict:
+    swarm = Swarm(cfg, out)
+    try:
+        swarm.start()
+        info = asyncio.run(mission(swarm, duration))
+        swarm.signal_all(signal.SIGTERM)
+        codes = swarm.wait_exit(30.0)
+    finally:
+        swarm.close()
+    info["exit_codes"] = codes
+    if figures and swarm.records():
+        from companion.plot import plot_records
+
+        plot_records(swarm.records(), out / "figures")
+    (out / "mission.json").write_text(json.dumps(info, indent=2))
+    return info

@@ -1,0 +1,260 @@
+"""ClockSync: NTP-style peer clock offsets, over real zenoh and over MemoryTransport."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import re
+import socket
+import time
+
+import pytest
+
+from companion import keys, wire
+from companion.config import TransportConfig
+from companion.timesync import ClockSync
+from companion.transport.memory import MemoryBus
+from companion.transport.zenoh_transport import ZenohTransport
+
+P = "tsync"
+
+
+def run(coro, timeout: float = 15.0):
+    async def bounded():
+        return await asyncio.wait_for(coro, timeout)
+
+    return asyncio.run(bounded())
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def zenoh_pair():
+    pa, pb = free_port(), free_port()
+    a = ZenohTransport(TransportConfig(listen=[f"tcp/127.0.0.1:{pa}"]))
+    b = ZenohTransport(TransportConfig(listen=[f"tcp/127.0.0.1:{pb}"], connect=[f"tcp/127.0.0.1:{pa}"]))
+    await a.start()
+    await b.start()
+    return a, b
+
+
+async def poll_until_answered(client: ClockSync, peer: int, timeout: float = 5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        r = await client.poll(peer)
+        if r is not None:
+            return r
+        await asyncio.sleep(0.05)
+    raise AssertionError(f"peer {peer} never answered: {client.stats}")
+
+
+def warnings_for(caplog, peer: int) -> list[logging.LogRecord]:
+    return [r for r in caplog.records if r.name == "companion.timesync" and r.levelno == logging.WARNING
+            and f"agent {peer} " in r.getMessage()]
+
+
+def logged_offset_ms(record: logging.LogRecord) -> float:
+    m = re.search(r"off by ([+-][0-9.]+) ms", record.getMessage())
+    assert m, record.getMessage()
+    return float(m.group(1))
+
+
+# ------------------------------------------------------------------ over zenoh
+
+
+def test_clock_sync_between_two_zenoh_transports(caplog):
+    caplog.set_level(logging.DEBUG, logger="companion.timesync")
+
+    async def main():
+        a, b = await zenoh_pair()
+        try:
+            server = ClockSync()
+            key = server.serve(a, P, 1)
+            assert key == keys.time(P, 1)
+            client = ClockSync(b, P, 2, timeout=1.0)
+            await poll_until_answered(client, 1)
+            for _ in range(8):
+                assert await client.poll(1) is not None
+            offset, delay, age = client.offsets()[1]
+            assert abs(offset) < 0.005
+            assert 0.0 < delay < 0.05
+            assert 0.0 <= age < 2.0
+            assert server.stats["served"] >= 9
+            assert client.stats["malformed"] == 0
+            assert warnings_for(caplog, 1) == []
+
+            # a malformed reply on a real zenoh queryable: counted, ignored, not raised
+            a.declare_queryable(keys.time(P, 3), lambda k, p: b"not a timesync reply")
+            deadline = time.monotonic() + 3
+            while client.stats["malformed"] == 0 and time.monotonic() < deadline:
+                assert await client.poll(3) is None
+            assert client.stats["malformed"] >= 1
+            assert 3 not in client.offsets()
+        finally:
+            await a.close()
+            await b.close()
+
+    run(main())
+
+
+def test_shifted_server_clock_is_measured_and_warned(caplog):
+    caplog.set_level(logging.INFO, logger="companion.timesync")
+
+    async def main():
+        a, b = await zenoh_pair()
+        try:
+            ClockSync(clock=lambda: time.time() + 0.2).serve(a, P, 1)
+            client = ClockSync(b, P, 2, warn_offset=0.01, timeout=1.0)
+            await poll_until_answered(client, 1)
+            for _ in range(4):
+                await client.poll(1)
+            offset, delay, _age = client.offsets()[1]
+            assert offset == pytest.approx(0.2, abs=0.005)
+            assert delay > 0
+            w = warnings_for(caplog, 1)
+            assert len(w) == 1  # once per peer, not once per poll
+            assert logged_offset_ms(w[0]) == pytest.approx(200, abs=5)
+        finally:
+            await a.close()
+            await b.close()
+
+    run(main())
+
+
+# ------------------------------------------------------------------ over MemoryTransport
+
+
+def test_symmetric_delay_gives_zero_offset_and_the_round_trip():
+    async def main():
+        bus = MemoryBus()
+        a, b = bus.transport("a"), bus.transport("b")
+        await a.start()
+        await b.start()
+        bus.set_link("a", "b", delay=0.01, symmetric=True)
+        ClockSync().serve(a, P, 1)
+        client = ClockSync(b, P, 2)
+        for _ in range(3):
+            await client.poll(1)
+        offset, delay, _ = client.offsets()[1]
+        assert abs(offset) < 0.003
+        assert delay == pytest.approx(0.02, abs=0.01)
+
+    run(main())
+
+
+def test_lowest_delay_sample_of_the_last_window_wins():
+    async def main():
+        bus = MemoryBus()
+        a, b = bus.transport("a"), bus.transport("b")
+        await a.start()
+        await b.start()
+        ClockSync().serve(a, P, 1)
+        client = ClockSync(b, P, 2, window=8)
+        await client.poll(1)  # fast sample (no delay): becomes the estimate
+        fast = client.offsets()[1]
+        bus.set_link("b", "a", delay=0.03)  # request path only: asymmetric, biases the offset
+        for _ in range(3):
+            o, d = await client.poll(1)
+            assert d > 0.025 and o > 0.01  # half the asymmetry: the server looks ahead
+        assert client.offsets()[1][:2] == fast[:2]
+        for _ in range(8):  # the fast sample falls out of the window
+            await client.poll(1)
+        assert client.offsets()[1][1] > 0.025
+
+    run(main())
+
+
+def test_warning_once_until_recovered(caplog):
+    caplog.set_level(logging.INFO, logger="companion.timesync")
+
+    async def main():
+        bus = MemoryBus()
+        a, b = bus.transport("a"), bus.transport("b")
+        await a.start()
+        await b.start()
+        shift = [0.5]
+        ClockSync(clock=lambda: time.time() + shift[0]).serve(a, P, 1)
+        client = ClockSync(b, P, 2, warn_offset=0.05, window=2)
+        for _ in range(5):
+            await client.poll(1)
+        assert len(warnings_for(caplog, 1)) == 1
+        shift[0] = 0.0
+        for _ in range(3):
+            await client.poll(1)
+        assert any("back within" in r.getMessage() for r in caplog.records)
+        assert abs(client.offsets()[1][0]) < 0.01
+        shift[0] = -0.3
+        for _ in range(3):
+            await client.poll(1)
+        w = warnings_for(caplog, 1)
+        assert len(w) == 2 and logged_offset_ms(w[1]) == pytest.approx(-300, abs=5)
+
+    run(main())
+
+
+def test_malformed_and_mismatched_replies_are_counted_not_raised():
+    async def main():
+        bus = MemoryBus()
+        a, b = bus.transport("a"), bus.transport("b")
+        await a.start()
+        await b.start()
+        now = time.time()
+        good_but_stale = wire.TimeSyncResponse(sender=4, seq=0, send_time=now, peer=2, t0=now - 100,
+                                               t1=now, t2=now).encode()
+        for_someone_else = wire.TimeSyncResponse(sender=5, seq=0, send_time=now, peer=9, t0=now,
+                                                 t1=now, t2=now).encode()
+        wrong_sender = wire.TimeSyncResponse(sender=1, seq=0, send_time=now, peer=2, t0=now,
+                                             t1=now, t2=now).encode()
+        a.declare_queryable(keys.time(P, 3), lambda k, p: b"\x00garbage")
+        a.declare_queryable(keys.time(P, 4), lambda k, p: good_but_stale)
+        a.declare_queryable(keys.time(P, 5), lambda k, p: for_someone_else)
+        a.declare_queryable(keys.time(P, 6), lambda k, p: wrong_sender)
+        a.declare_queryable(keys.time(P, 7), lambda k, p: p)  # echoes the request (wrong kind)
+        client = ClockSync(b, P, 2, timeout=0.2)
+        for peer in (3, 4, 5, 6, 7):
+            assert await client.poll(peer) is None
+        assert client.stats["malformed"] == 5
+        assert client.offsets() == {}
+        assert await client.poll(8) is None  # nobody serves agent 8
+        assert client.stats["no_reply"] == 1
+
+    run(main())
+
+
+def test_server_ignores_bad_requests():
+    sync = ClockSync(agent_id=1)
+    assert sync._answer(keys.time(P, 1), b"junk") is None
+    other = wire.TimeSyncRequest(sender=2, seq=0, send_time=time.time(), peer=7, t0=time.time()).encode()
+    assert sync._answer(keys.time(P, 1), other) is None  # addressed to agent 7
+    mine = wire.TimeSyncRequest(sender=2, seq=0, send_time=time.time(), peer=1, t0=time.time()).encode()
+    resp = wire.decode(wire.TimeSyncResponse, sync._answer(keys.time(P, 1), mine))
+    assert resp.sender == 1 and resp.peer == 2 and resp.t2 >= resp.t1
+    assert sync.stats["bad_requests"] == 2 and sync.stats["served"] == 1
+
+
+def test_run_polls_every_peer_until_cancelled():
+    async def main():
+        bus = MemoryBus()
+        ts = [bus.transport(str(i)) for i in (1, 2, 3)]
+        for t in ts:
+            await t.start()
+        for i, t in zip((1, 2, 3), ts):
+            ClockSync().serve(t, P, i)
+        client = ClockSync(ts[0], P, 1)
+        task = asyncio.create_task(client.run([1, 2, 3], period=0.02))
+        await asyncio.sleep(0.15)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert set(client.offsets()) == {2, 3}  # not itself
+        assert client.stats["polls"] >= 6
+
+    run(main())
+
+
+def test_poll_without_transport_is_a_programming_error():
+    with pytest.raises(RuntimeError, match="transport"):
+        run(ClockSync().poll(1))

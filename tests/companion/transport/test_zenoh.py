@@ -1,0 +1,477 @@
+"""ZenohTransport against REAL zenoh sessions on loopback (no mock of zenoh).
+
+Static endpoints on 127.0.0.1 with free ports, multicast scouting off.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from companion import keys
+from companion.config import TransportConfig
+from companion.transport.base import TransportError
+from companion.transport.zenoh_transport import ZenohTransport, build_config
+
+ROOT = Path(__file__).resolve().parents[3]
+PREFIX = "ztest"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def ep(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def run(coro, timeout: float = 15.0):
+    async def bounded():
+        return await asyncio.wait_for(coro, timeout)
+
+    return asyncio.run(bounded())
+
+
+def mesh_configs(n: int) -> list[TransportConfig]:
+    """n peers; peer i listens on its own port and connects to every earlier one."""
+    ports = [free_port() for _ in range(n)]
+    return [TransportConfig(mode="peer", listen=[ep(ports[i])], connect=[ep(p) for p in ports[:i]])
+            for i in range(n)]
+
+
+async def eventually(cond, timeout: float = 5.0, step: float = 0.02, tick=None) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if tick is not None:
+            tick()
+        if cond():
+            return True
+        await asyncio.sleep(step)
+    return cond()
+
+
+def python(code: str, timeout: float, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, **kw)
+
+
+# ------------------------------------------------------------------ config
+
+
+def test_build_config_sets_the_documented_keys():
+    cfg = TransportConfig(mode="client", connect=["tcp/127.0.0.1:7447"], listen=["tcp/127.0.0.1:7448"],
+                          multicast_scouting=False, timestamping=True)
+    conf = build_config(cfg)
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7448"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("timestamping/enabled")) == {"router": True, "peer": True, "client": True}
+
+    off = build_config(TransportConfig(timestamping=False, multicast_scouting=True))
+    assert json.loads(off.get_json("mode")) == "peer"
+    assert json.loads(off.get_json("scouting/multicast/enabled")) is True
+    assert json.loads(off.get_json("timestamping/enabled")) == {"router": True, "peer": False, "client": False}
+
+
+def test_passthrough_is_applied_last_and_wins():
+    cfg = TransportConfig(zenoh={"queries_default_timeout": 1234, "scouting/multicast/enabled": True,
+                                 "transport/link/tx/lease": 5000})
+    conf = build_config(cfg)
+    assert json.loads(conf.get_json("queries_default_timeout")) == 1234
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is True
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 5000
+
+
+def test_timestamping_setting_takes_effect_on_real_sessions():
+    import zenoh
+
+    for ts in (True, False):
+        ca, cb = mesh_configs(2)
+        a = zenoh.open(build_config(ca.model_copy(update={"timestamping": ts})))
+        b = zenoh.open(build_config(cb.model_copy(update={"timestamping": ts})))
+        stamps = []
+        sub = b.declare_subscriber("ztest/ts", lambda s: stamps.append(s.timestamp))
+        try:
+            deadline = time.monotonic() + 5
+            while not stamps and time.monotonic() < deadline:
+                a.put("ztest/ts", b"x")
+                time.sleep(0.02)
+        finally:
+            sub.undeclare()
+            a.close()
+            b.close()
+        assert stamps, "no sample arrived"
+        assert (stamps[0] is not None) is ts
+
+
+def test_bad_passthrough_key_raises_naming_it():
+    with pytest.raises(TransportError, match="no/such/key"):
+        build_config(TransportConfig(zenoh={"no/such/key": 1}))
+    with pytest.raises(TransportError, match="transport/link/tx/lease"):
+        build_config(TransportConfig(zenoh={"transport/link/tx/lease": "soon"}))
+    t = ZenohTransport(TransportConfig(zenoh={"bogus_key": True}))
+    with pytest.raises(TransportError, match="bogus_key"):
+        run(t.start())
+    run(t.close())  # safe after a failed start
+
+
+def test_bad_endpoint_raises_naming_the_key():
+    with pytest.raises(TransportError, match="connect/endpoints"):
+        build_config(TransportConfig(connect=["nonsense"]))
+
+
+# ------------------------------------------------------------------ pub/sub
+
+
+def test_two_peers_exchange_states_in_the_loop_thread():
+    async def main():
+        ca, cb = mesh_configs(2)
+        a, b = ZenohTransport(ca), ZenohTransport(cb)
+        await a.start()
+        await b.start()
+        try:
+            loop_thread = threading.get_ident()
+            got: list[tuple[str, bytes, float, int, float]] = []
+            sent: dict[bytes, float] = {}
+            b.subscribe(keys.state(PREFIX, 1), lambda k, p, t: got.append((k, p, t, threading.get_ident(),
+                                                                          time.time())))
+            a.subscribe(keys.state(PREFIX, 2), lambda k, p, t: got.append((k, p, t, threading.get_ident(),
+                                                                          time.time())))
+            i = 0
+
+            def tick():
+                nonlocal i
+                payload = b"state-%d" % i
+                sent[payload] = time.time()
+                a.publish(keys.state(PREFIX, 1), payload)
+                b.publish(keys.state(PREFIX, 2), b"from-b")
+                i += 1
+
+            assert await eventually(lambda: {g[0] for g in got} == {keys.state(PREFIX, 1), keys.state(PREFIX, 2)},
+                                    tick=tick, step=0.05)
+            # 20 Hz for 1 s, then look at what arrived
+            got.clear()
+            for _ in range(20):
+                tick()
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(0.1)
+            from_a = [g for g in got if g[0] == keys.state(PREFIX, 1)]
+            assert len(from_a) >= 18  # loopback, DROP only under congestion
+            lat = []
+            for key, payload, t_rx, tid, t_handler in got:
+                assert tid == loop_thread
+                assert t_rx <= t_handler + 1e-6 and t_handler - t_rx < 0.5
+                if key == keys.state(PREFIX, 1):
+                    assert payload in sent
+                    lat.append(t_rx - sent[payload])
+                    assert 0.0 <= lat[-1] < 0.1
+            assert any(p == b"from-b" for _, p, *_ in got)
+            assert statistics.median(lat) < 0.02
+            print(f"in-process loopback latency: median {statistics.median(lat) * 1e3:.3f} ms, "
+                  f"max {max(lat) * 1e3:.3f} ms over {len(lat)} samples")
+            assert a.stats["published"] >= 20 and a.stats["publish_errors"] == 0
+            assert b.stats["received"] >= 18 and b.stats["callback_errors"] == 0
+        finally:
+            await a.close()
+            await b.close()
+
+    run(main())
+
+
+def test_four_transports_see_each_other_with_a_wildcard():
+    async def main():
+        ts = [ZenohTransport(c) for c in mesh_configs(4)]
+        for t in ts:
+            await t.start()
+        try:
+            seen: list[set[int]] = [set() for _ in ts]
+            for i, t in enumerate(ts):
+                t.subscribe(keys.all_states(PREFIX), lambda k, p, _t, i=i: seen[i].add(keys.agent_id(k)))
+
+            def tick():
+                for i, t in enumerate(ts, start=1):
+                    t.publish(keys.state(PREFIX, i), b"s%d" % i)
+
+            assert await eventually(lambda: all(s == {1, 2, 3, 4} for s in seen), timeout=8.0, step=0.05,
+                                    tick=tick), seen
+        finally:
+            for t in ts:
+                await t.close()
+
+    run(main())
+
+
+def test_publish_never_raises_and_counts_errors():
+    async def main():
+        (c,) = mesh_configs(1)
+        t = ZenohTransport(c)
+        t.publish("ztest/agent/1/state", b"x")  # not started
+        await t.start()
+        t.publish("ztest/agent/1/state", b"x")
+        t.publish("not//a/valid/key", b"x")  # zenoh rejects the key
+        await t.close()
+        t.publish("ztest/agent/1/state", b"x")  # closed
+        assert t.stats["published"] == 1
+        assert t.stats["publish_errors"] == 3
+
+    run(main())
+
+
+def test_handler_exceptions_are_counted_not_raised():
+    async def main():
+        (c,) = mesh_configs(1)
+        t = ZenohTransport(c)
+        await t.start()
+        try:
+            ok = []
+
+            def bad(k, p, rt):
+                raise ValueError("boom")
+
+            t.subscribe("ztest/x", bad)
+            t.subscribe("ztest/x", lambda k, p, rt: ok.append(p))
+            assert await eventually(lambda: len(ok) >= 3, tick=lambda: t.publish("ztest/x", b"p"))
+            assert t.stats["callback_errors"] >= 3
+        finally:
+            await t.close()
+
+    run(main())
+
+
+def test_subscriber_is_robust_to_a_closed_loop():
+    (ca, cb) = mesh_configs(2)
+    a, b = ZenohTransport(ca), ZenohTransport(cb)
+    got = []
+
+    async def start_a():
+        await a.start()
+        a.subscribe("ztest/late", lambda k, p, t: got.append(p))
+
+    run(start_a())  # asyncio.run closes this loop; a's session stays open
+
+    async def publish_from_b():
+        await b.start()
+        try:
+            assert await eventually(lambda: a.stats["dropped_loop_closed"] >= 3,
+                                    tick=lambda: b.publish("ztest/late", b"x"))
+        finally:
+            await b.close()
+
+    run(publish_from_b())
+    assert got == []  # nothing ran on the dead loop, nothing raised in zenoh's thread
+    run(a.close())
+
+
+# ------------------------------------------------------------------ lifecycle
+
+
+def test_close_is_idempotent_and_safe_without_start():
+    async def main():
+        (c,) = mesh_configs(1)
+        never = ZenohTransport(c)
+        await never.close()
+        await never.close()
+        t = ZenohTransport(c)
+        await t.start()
+        t.subscribe("ztest/**", lambda *a: None)
+        t.declare_queryable("ztest/q", lambda k, p: b"r")
+        t.publish("ztest/a", b"x")
+        await asyncio.gather(t.close(), t.close())
+        await t.close()
+        assert t.session is None
+        with pytest.raises(TransportError, match="not open"):
+            t.subscribe("ztest/**", lambda *a: None)
+
+    run(main())
+
+
+def test_async_context_manager_closes():
+    async def main():
+        (c,) = mesh_configs(1)
+        async with ZenohTransport(c) as t:
+            assert t.is_open
+            t.subscribe("ztest/**", lambda *a: None)
+        assert not t.is_open
+
+    run(main())
+
+
+SUBSCRIBE_AND_EXIT = """
+    import asyncio, socket
+    from companion.config import TransportConfig
+    from companion.transport.zenoh_transport import ZenohTransport
+
+    s = socket.socket(); s.bind(("127.0.0.1", 0)); port = s.getsockname()[1]; s.close()
+
+    async def main():
+        t = ZenohTransport(TransportConfig(listen=[f"tcp/127.0.0.1:{port}"]))
+        await t.start()
+        t.subscribe("ztest/**", lambda k, p, rt: None)
+        t.declare_queryable("ztest/q", lambda k, p: b"r")
+        t.publish("ztest/a", b"x")
+        await asyncio.sleep(0.1)
+        if CLOSE:
+            await t.close()
+        print("done", flush=True)
+
+    asyncio.run(main())
+"""
+
+
+def test_subprocess_with_a_callback_exits_after_close():
+    t0 = time.monotonic()
+    r = python("CLOSE = True\n" + textwrap.dedent(SUBSCRIBE_AND_EXIT), timeout=20)
+    assert r.returncode == 0, r.stderr
+    assert "done" in r.stdout
+    assert time.monotonic() - t0 < 10
+
+
+def test_subprocess_that_forgets_close_still_exits():
+    # the interpreter-exit safety net closes the session (and says so)
+    r = python("CLOSE = False\n" + textwrap.dedent(SUBSCRIBE_AND_EXIT), timeout=20)
+    assert r.returncode == 0, r.stderr
+    assert "not closed" in r.stderr
+
+
+# ------------------------------------------------------------------ client mode / router
+
+
+def test_client_towards_nothing_raises_with_the_endpoint():
+    endpoint = ep(free_port())  # nothing listens there
+    t = ZenohTransport(TransportConfig(mode="client", connect=[endpoint]))
+    t0 = time.monotonic()
+    with pytest.raises(TransportError) as e:
+        run(t.start(), timeout=10)
+    assert endpoint in str(e.value)
+    assert "client" in str(e.value)
+    assert time.monotonic() - t0 < 5
+    run(t.close())
+
+
+def test_client_without_endpoints_is_refused_clearly():
+    with pytest.raises(TransportError, match="transport.connect"):
+        run(ZenohTransport(TransportConfig(mode="client")).start())
+
+
+def test_peer_listen_conflict_raises():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        with pytest.raises(TransportError, match=f"127.0.0.1:{port}"):
+            run(ZenohTransport(TransportConfig(listen=[ep(port)])).start())
+
+
+def _read_line(stream, timeout: float) -> str:
+    out: list[str] = []
+    th = threading.Thread(target=lambda: out.append(stream.readline()), daemon=True)
+    th.start()
+    th.join(timeout)
+    return out[0] if out else ""
+
+
+def test_router_subprocess_and_two_clients():
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "companion.transport.router", "--listen", ep(port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        line = _read_line(proc.stdout, 10)
+        assert line.startswith(f"router listening on {ep(port)}"), (line, proc.poll())
+
+        async def main():
+            c1 = ZenohTransport(TransportConfig(mode="client", connect=[ep(port)]))
+            c2 = ZenohTransport(TransportConfig(mode="client", connect=[ep(port)]))
+            await c1.start()
+            await c2.start()
+            try:
+                got1, got2 = [], []
+                c1.subscribe(keys.all_states(PREFIX), lambda k, p, t: got1.append((k, p)))
+                c2.subscribe(keys.all_states(PREFIX), lambda k, p, t: got2.append((k, p)))
+                c2.declare_queryable(keys.time(PREFIX, 2), lambda k, p: b"pong:" + p)
+
+                def tick():
+                    c1.publish(keys.state(PREFIX, 1), b"one")
+                    c2.publish(keys.state(PREFIX, 2), b"two")
+
+                assert await eventually(lambda: (keys.state(PREFIX, 2), b"two") in got1
+                                        and (keys.state(PREFIX, 1), b"one") in got2, tick=tick, step=0.05)
+                replies = await c1.query(keys.time(PREFIX, 2), b"ping", timeout=2.0)
+                assert replies == [(keys.time(PREFIX, 2), b"pong:ping")]
+            finally:
+                await c1.close()
+                await c2.close()
+
+        run(main())
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+        assert "router stopped" in proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+
+
+def test_router_refuses_a_taken_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        r = subprocess.run([sys.executable, "-m", "companion.transport.router", "--listen", ep(port)],
+                           capture_output=True, text=True, timeout=20, cwd=ROOT)
+    assert r.returncode == 1
+    assert f"127.0.0.1:{port}" in r.stderr
+
+
+# ------------------------------------------------------------------ query
+
+
+def test_query_queryable_round_trip():
+    async def main():
+        ca, cb = mesh_configs(2)
+        a, b = ZenohTransport(ca), ZenohTransport(cb)
+        await a.start()
+        await b.start()
+        try:
+            seen = []
+            a.declare_queryable(keys.time(PREFIX, 1), lambda k, p: (seen.append((k, p)), p[::-1])[1])
+            b.declare_queryable(keys.time(PREFIX, 2), lambda k, p: b"two")
+            b.declare_queryable(keys.time(PREFIX, 3), lambda k, p: None)  # declines to answer
+
+            async def ready():
+                return await b.query(keys.time(PREFIX, 1), b"abc", timeout=0.5)
+
+            deadline = time.monotonic() + 5
+            replies = await ready()
+            while not replies and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+                replies = await ready()
+            assert replies == [(keys.time(PREFIX, 1), b"cba")]
+            assert seen[-1] == (keys.time(PREFIX, 1), b"abc")
+
+            every = await b.query(f"{PREFIX}/agent/*/time", b"x", timeout=1.0)
+            assert sorted(every) == [(keys.time(PREFIX, 1), b"x"), (keys.time(PREFIX, 2), b"two")]
+
+            t0 = time.monotonic()
+            assert await b.query(keys.time(PREFIX, 9), b"x", timeout=1.0) == []  # nobody serves it
+            assert await b.query(keys.time(PREFIX, 3), b"x", timeout=1.0) == []
+            assert time.monotonic() - t0 < 2.5
+        finally:
+            await a.close()
+            await b.close()
+
+    run(main())
