@@ -166,7 +166,7 @@ def main(args, cfg: SwarmConfig) -> int:
         elif args.action == "formation":
             text = open(args.file, encoding="utf-8").read()
             at = time.time() + args.lead
-            asyncio.run(send(cfg, C.SET_FORMATION, target=args.target, arg=at, payload=text, connect=connect))
+            asyncio.run(send(cfg, C.SET_FORMATION, target=args.target, epoch=at, payload=text, connect=connect))
         elif args.action == "status":
             view = asyncio.run(watch(cfg, args.wait, connect))
             Console().print(view.table())

@@ -126,7 +126,7 @@ class Daemon:
         self.drops = wire.DropCounter()
         self.seq = wire.SeqCounter()
         self.neighbours = NeighbourTable(agent_id, cfg.T, cfg.delays.tau_max, cfg.safety.neighbour_timeout)
-        self.sm = S.FlightStateMachine()
+        self.sm = S.FlightStateMachine.from_config(cfg.safety)
         sf = cfg.safety
         self.geofence = Geofence(sf.geofence.min, sf.geofence.max)
         self.separation = SeparationMonitor(sf.min_separation)
@@ -183,6 +183,8 @@ class Daemon:
         self.transport.subscribe(keys.cmd(self.prefix), self._on_cmd)
         await self.mocap.start()
         await self.vehicle.connect(cfg.vehicle.connect_timeout)
+        if hasattr(self.vehicle, "pilot_takeover"):  # the sim vehicle: accept simulated faults
+            self.transport.subscribe(keys.sim_fault(self.prefix, self.id), self._on_sim_fault)
         self.watchdog = Watchdog(self.vehicle, cfg.safety.watchdog_timeout)
         self.watchdog.start()
 
@@ -244,11 +246,29 @@ class Daemon:
         elif msg.command == C.KILL:
             self._post(S.CmdKill(), "ground: kill")
         elif msg.command == C.SET_FORMATION:
-            self._set_formation(msg.payload, msg.arg)
+            self._set_formation(msg.payload, msg.epoch)
         elif msg.command == C.STATUS_REQUEST:
             self._last_health = 0.0
 
-    def _set_formation(self, text: str, t_switch: float) -> None:
+    def _on_sim_fault(self, key: str, payload: bytes, recv_time: float) -> None:
+        """Simulator only: inject a fault into the sim vehicle / mocap (tests, the harness)."""
+        fault = payload.decode("utf-8", "replace").strip()
+        hooks = {
+            "mocap_off": getattr(self.mocap, "stop", None),
+            "mocap_on": getattr(self.mocap, "resume", None),
+            "pilot_takeover": self.vehicle.pilot_takeover,
+            "link_loss": getattr(self.vehicle, "lose_link", None),
+            "link_restore": getattr(self.vehicle, "restore_link", None),
+            "stall": lambda: time.sleep(1.0),  # blocks the loop thread: the watchdog must act
+        }
+        hook = hooks.get(fault)
+        if hook is None:
+            log.warning("unknown sim fault %r", fault)
+            return
+        self._event("sim_fault", fault)
+        hook()
+
+    def _set_formation(self, text: str, t_switch: float | None) -> None:
         """Blend into a new formation from swarm time t_switch (C2 transition)."""
         import yaml
         from pydantic import TypeAdapter
@@ -264,7 +284,7 @@ class Daemon:
         except Exception as exc:  # a bad formation from the ground must not touch the running one
             self._event("set_formation_rejected", str(exc).splitlines()[0])
             return
-        start = self.clock.k_of(t_switch) if t_switch > 0 else self.clock.k_now() + int(1 / self.T)
+        start = self.clock.k_of(t_switch) if t_switch is not None else self.clock.k_now() + int(round(1 / self.T))
         kappa = start - (self.k0 if self.k0 is not None else start)
         self.formation = FormationSequence((self.formation, new), (0.0, max(kappa, 1) * self.T), transition=2.0)
         self._event("set_formation", f"new formation from sample {start}")
@@ -312,8 +332,8 @@ class Daemon:
                     self._offboard = False
                     await v.land()
                 elif action == S.Action.STOP_OFFBOARD:
+                    # stop streaming only: switching the autopilot's mode here would fight a pilot
                     self._offboard = False
-                    await v.stop_offboard()
                 elif action == S.Action.KILL:
                     self._offboard = False
                     await v.kill()
@@ -359,7 +379,7 @@ class Daemon:
         elif self.sm.phase == S.Phase.BOOT:
             self._fire(S.VehicleConnected())
         elif self.sm.link_lost:
-            self._fire(S.LinkRecovered())
+            self._fire(S.LinkRecovered(vs.mode.value))
         if vs.connected:
             if self._offboard and vs.mode != AutopilotMode.OFFBOARD and self.sm.is_airborne:
                 self._offboard = False
@@ -381,9 +401,13 @@ class Daemon:
     async def _tick(self, k: int, late: float) -> None:
         t_tick = self.clock.t_of(k)
         now = self.now()
-        for ev, detail in self._pending:
+        pending, self._pending = self._pending, []
+        for ev, detail in pending:
             self._fire(ev, detail)
-        self._pending.clear()
+        tr = self.sm.tick(now)  # timers inside the state machine (hold_before_land)
+        if tr is not None:
+            self._event("transition", f"{tr.source.name} -> {tr.target.name}: {tr.reason}")
+            self._spawn(self._act(tr))
         if self.watchdog is not None and self.watchdog.fired:
             self.watchdog.fired = 0
             self._fire(S.LoopStalled(), "the watchdog had to send a safe setpoint")

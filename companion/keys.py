@@ -5,6 +5,7 @@
     <prefix>/agent/<id>/time     queryable: TIMESYNC request -> response (clock offsets)
     <prefix>/mocap/<id>          MOCAP poses of rigid body / agent <id> (ground station or mocap bridge)
     <prefix>/cmd                 CMD from the ground station (target 0 = every agent)
+    <prefix>/sim/<id>/fault      simulator only: a fault to inject (mocap_off, pilot_takeover, ...)
 
 <prefix> is ``transport.key_prefix`` or else the swarm name.
 """
@@ -34,6 +35,10 @@ def mocap(prefix: str, agent: int) -> str:
 
 def cmd(prefix: str) -> str:
     return f"{prefix}/cmd"
+
+
+def sim_fault(prefix: str, agent: int) -> str:
+    return f"{prefix}/sim/{agent}/fault"
 
 
 def all_states(prefix: str) -> str:

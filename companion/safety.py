@@ -45,6 +45,10 @@ DEFAULT_FENCE_MARGIN = 0.5
 
 _AXES = ("x", "y", "z")
 
+#: Timeouts count as reached within this many seconds, so that tick arithmetic
+#: (100.0 + 6 * 0.05 - 100.0 = 0.2999...) does not miss a boundary by a rounding error.
+_TIME_EPS = 1e-9
+
 
 def _positive(name: str, x: Any) -> float:
     try:
@@ -282,6 +286,8 @@ class MocapWatch:
     The first call always returns it. So each transition is emitted exactly
     once: LOST once, then LOST_LONG once, then OK on recovery. If the age
     jumps from OK straight past ``timeout_land``, only LOST_LONG is emitted.
+    A timeout counts as reached within 1 ns, so that tick arithmetic cannot
+    miss it by a rounding error.
     ``status(now)`` is the level, with no side effect. ``status_now`` is the
     level as of the last ``update``/``poll``.
     """
@@ -318,7 +324,7 @@ class MocapWatch:
         return max(0.0, float(now) - self._last)
 
     def status(self, now: float) -> MocapStatus:
-        age = self.age(now)
+        age = self.age(now) + _TIME_EPS
         if age >= self.timeout_land:
             return MocapStatus.LOST_LONG
         if age >= self.timeout_hold:
@@ -368,7 +374,7 @@ class Watchdog:
         return max(0.0, float(now) - self._last)
 
     def expired(self, now: float) -> bool:
-        return self.age(now) >= self.timeout
+        return self.age(now) + _TIME_EPS >= self.timeout
 
     def tripped(self, now: float) -> bool:
         if not self.expired(now) or self._tripped:
@@ -402,7 +408,7 @@ class NeighbourWatch:
         return math.inf if t is None else max(0.0, float(now) - t)
 
     def fresh(self, now: float) -> set[Hashable]:
-        return {nid for nid in self._last if self.age(nid, now) < self.timeout}
+        return {nid for nid in self._last if self.age(nid, now) + _TIME_EPS < self.timeout}
 
     def stale(self, now: float) -> set[Hashable]:
         """Neighbours heard from before but not within ``timeout``."""

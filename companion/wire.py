@@ -546,6 +546,8 @@ class Cmd(_Base):
             if self.epoch is None:
                 raise WireError("nonfinite", "CMD.epoch is NaN but START requires an epoch")
             _time("CMD.epoch", self.epoch)
+        elif self.command == Command.SET_FORMATION and self.epoch is not None:
+            _time("CMD.epoch", self.epoch)  # optional: when the blend into the new formation starts
         elif self.epoch is not None:
             raise WireError("range", f"CMD.epoch={self.epoch!r} must be NaN for {Command(self.command).name}")
         _bounded("CMD.arg", self.arg, -CMD_ARG_LIMIT, CMD_ARG_LIMIT)

@@ -1,0 +1,121 @@
+"""Run real Daemon objects in this process on the memory transport (tests only)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+
+from companion import keys, wire
+from companion.config import parse_config_text
+from companion.core.formation import sample
+from companion.ctl import start_epoch
+from companion.daemon import Daemon
+from companion.transport.memory import MemoryBus
+from companion.vehicle.sim import SimVehicle
+from tests.conftest import EXAMPLES
+
+
+
+def make_config(**safety):
+    """The paper's swarm with a slow circle, the ideal sim vehicle, a low takeoff and short failsafe timers."""
+    text = (EXAMPLES / "paper_section4.yaml").read_text()
+    for i, init in enumerate(["{p: [0.8, -0.4], v: [-0.1, 0.5]}", "{p: [-0.7, 0.7], v: [0.0, -0.1]}",
+                              "{p: [-0.5, -0.8], v: [0.5, 0.0]}", "{p: [0.6, -0.7], v: [0.1, 0.2]}"]):
+        text = text.replace(f", initial: {init}", "")
+    text = text.replace("omega: 3.14", "omega: 0.5")
+    cfg = parse_config_text(text)
+    sf = {"mocap_timeout": 0.3, "mocap_land_after": 1.0, "hold_before_land": 1.0, "min_separation": 0.2,
+          **safety}
+    return cfg.model_copy(update={
+        "vehicle": cfg.vehicle.model_copy(update={"plant": "ideal", "takeoff_altitude": 0.5}),
+        "safety": cfg.safety.model_copy(update=sf),
+        "logging": cfg.logging.model_copy(update={"record": False}),
+    })
+
+
+class Fleet:
+    """N daemons + a ground transport on one MemoryBus, in the running loop."""
+
+    def __init__(self, cfg, ids=None, *, bus=None, vehicles=None, recorders=None):
+        self.cfg = cfg
+        self.bus = bus or MemoryBus()
+        self.ids = list(ids or range(1, cfg.n + 1))
+        self.daemons = {}
+        for i in self.ids:
+            v = (vehicles or {}).get(i)
+            self.daemons[i] = Daemon(cfg, i, transport=self.bus.transport(f"agent{i}"), vehicle=v,
+                                     recorder=(recorders or {}).get(i))
+        self.ground = self.bus.transport("ground")
+        self.tasks = {}
+        self.seq = wire.SeqCounter()
+        self.prefix = cfg.transport.key_prefix or cfg.swarm
+
+    async def __aenter__(self):
+        await self.ground.start()
+        for i, d in self.daemons.items():
+            self.tasks[i] = asyncio.create_task(d.run())
+        await self.until(lambda: all(d.vehicle is not None and d.stats.ticks > 2 for d in self.daemons.values()), 5)
+        return self
+
+    async def __aexit__(self, *exc):
+        for d in self.daemons.values():
+            d._exit.set()
+        await asyncio.wait_for(asyncio.gather(*self.tasks.values(), return_exceptions=True), 10)
+        await self.ground.close()
+
+    def cmd(self, command, sender=0, **kw) -> None:
+        m = wire.Cmd(sender=sender, seq=self.seq.next(wire.Kind.CMD), send_time=time.time(), command=command, **kw)
+        self.ground.publish(keys.cmd(self.prefix), m.encode())
+
+    def fault(self, i: int, name: str) -> None:
+        self.ground.publish(keys.sim_fault(self.prefix, i), name.encode())
+
+    def phases(self) -> dict[int, str]:
+        return {i: d.sm.phase.name for i, d in self.daemons.items()}
+
+    async def until(self, cond, timeout: float, what: str = "") -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if cond():
+                return
+            await asyncio.sleep(0.05)
+        raise AssertionError(f"timed out after {timeout} s waiting for {what or cond}: phases {self.phases()}")
+
+    async def until_phase(self, name: str, timeout: float = 10.0, ids=None) -> None:
+        ids = ids or self.ids
+        await self.until(lambda: all(self.daemons[i].sm.phase.name == name for i in ids), timeout, name)
+
+    async def takeoff(self) -> None:
+        self.cmd(wire.Command.TAKEOFF, arg=self.cfg.vehicle.takeoff_altitude)
+        await self.until_phase("HOVER", 10)
+
+    async def start(self, lead: float = 0.5) -> float:
+        epoch = start_epoch(self.cfg.T, lead, time.time())
+        self.cmd(wire.Command.START, epoch=epoch)
+        await self.until_phase("FORMATION", 5)
+        await asyncio.sleep(max(0.0, epoch - time.time()))
+        return epoch
+
+    def formation_error(self) -> float:
+        """Df of the true vehicle states against h at the current formation sample."""
+        d0 = self.daemons[self.ids[0]]
+        kappa = d0.clock.k_now() - d0.k0
+        h = sample(d0.formation, [kappa], self.cfg.T)
+        total = 0.0
+        for i, d in self.daemons.items():
+            st = d.vehicle.state()
+            dim = self.cfg.axes
+            total += float(np.sum((st.position[:dim] - h.hp[0, i - 1]) ** 2)
+                           + np.sum((st.velocity[:dim] - h.hv[0, i - 1]) ** 2))
+        return total ** 0.5
+
+
+def sim_vehicle(cfg, i, **kw) -> SimVehicle:
+    from companion.scenario import build
+
+    sc = build(cfg)
+    home = np.zeros(3)
+    home[:2] = sc.p0[i - 1][:2]
+    return SimVehicle(plant="ideal", T=cfg.T, home=home, **kw)

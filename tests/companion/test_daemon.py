@@ -1,0 +1,312 @@
+"""The daemon's behaviour, in this process: real Daemon objects, sim vehicles, the memory transport."""
+
+import asyncio
+import math
+import time
+
+import numpy as np
+import pytest
+
+from companion import keys, wire
+from companion.transport.memory import MemoryBus
+from tests.companion.daemon_harness import Fleet, make_config, sim_vehicle
+
+
+
+def run(coro):
+    return asyncio.run(asyncio.wait_for(coro, 90))
+
+
+def test_four_daemons_take_off_fly_the_formation_and_land():
+    async def go():
+        cfg = make_config()
+        async with Fleet(cfg) as f:
+            await f.takeoff()
+            for d in f.daemons.values():
+                assert d.vehicle.state().position[2] == pytest.approx(0.5, abs=0.06)
+            await f.start()
+            df0 = f.formation_error()
+            await asyncio.sleep(8.0)
+            assert f.formation_error() < 0.1 * df0
+            d1 = f.daemons[1]
+            edges = d1.neighbours.edges(d1.clock.k_now() - 1, d1._in_neighbours(d1.clock.k_now() - 1 - d1.k0),
+                                        time.time())
+            assert edges and all(e.used for e in edges)
+            f.cmd(wire.Command.LAND)
+            await f.until(lambda: all(p in ("LANDED", "CONNECTED") for p in f.phases().values()), 10, "landed")
+            for d in f.daemons.values():
+                assert not d.vehicle.state().armed
+    run(go())
+
+
+def test_measured_tau_matches_an_injected_delay():
+    async def go():
+        cfg = make_config()
+        bus = MemoryBus()
+        bus.set_link("agent2", "agent1", delay=0.1)
+        async with Fleet(cfg, bus=bus) as f:
+            await f.takeoff()
+            await f.start()
+            await asyncio.sleep(2.0)
+            d1 = f.daemons[1]
+            link = d1.neighbours.links[2]
+            delays = np.array(link.delays)[-20:]
+            assert np.median(delays) == pytest.approx(0.1, abs=0.005)
+            k = d1.clock.k_now()
+            taus = [k - link.newest_at(k).k for _ in range(1)]
+            stats = link.stats(cfg.T, k, True)
+            assert stats.mean_ms == pytest.approx(100, abs=10)
+            assert taus[0] in (2, 3)  # 100 ms = 2 samples, +1 between ticks until the gather window of the next
+            undelayed = d1.neighbours.links[4]
+            assert np.median(np.array(undelayed.delays)[-20:]) < 0.01
+    run(go())
+
+
+def test_edge_drops_above_tau_max_and_comes_back():
+    async def go():
+        cfg = make_config()
+        bus = MemoryBus()
+        async with Fleet(cfg, bus=bus) as f:
+            await f.takeoff()
+            await f.start()
+            await asyncio.sleep(0.5)
+            d2 = f.daemons[2]  # in G2 agent 2 hears 1 and 3; in G1 and G3 it hears 1
+
+            def edge(why_ok=True):
+                k = d2.clock.k_now()
+                es = {e.j: e for e in d2.neighbours.edges(k, {1: 1.0}, time.time())}
+                return es[1]
+            assert edge().used
+            bus.set_link("agent1", "agent2", delay=0.25)  # 5 samples > tau_max = 3
+            await f.until(lambda: not edge().used and edge().why == "tau > tau_max", 3, "edge dropped")
+            assert f.phases()[2] == "FORMATION"
+            bus.set_link("agent1", "agent2", delay=0.0)
+            await f.until(lambda: edge().used, 3, "edge back")
+    run(go())
+
+
+def test_lost_neighbour_loses_its_edge_while_the_formation_goes_on():
+    async def go():
+        cfg = make_config()
+        bus = MemoryBus()
+        async with Fleet(cfg, bus=bus) as f:
+            await f.takeoff()
+            await f.start()
+            await asyncio.sleep(0.5)
+            for other in ("agent1", "agent2", "agent3", "ground"):
+                bus.set_link("agent4", other, drop=1.0)
+            d1 = f.daemons[1]
+            await f.until(lambda: d1.neighbours.edges(d1.clock.k_now(), {4: 1.0}, time.time())[0].why == "stale",
+                          3, "stale edge")
+            await asyncio.sleep(0.5)
+            assert [f.phases()[i] for i in (1, 2, 3)] == ["FORMATION"] * 3
+    run(go())
+
+
+def _bad_states():
+    good = wire.State(sender=2, seq=1, send_time=time.time(), k=10, meas_time=time.time(), dim=2,
+                      position=(0.1, 0.2, 0.0), velocity=(0.0, 0.0, 0.0), mode=wire.FlightMode.FORMATION)
+    raw = bytearray(good.encode())
+    nan = bytearray(raw)
+    nan[35:43] = np.float64(np.nan).tobytes()
+    version = bytearray(raw)
+    version[2] = 9
+    wrong_id = wire.State(sender=3, seq=1, send_time=time.time(), k=10, meas_time=time.time(), dim=2,
+                          position=(0.1, 0.2, 0.0), velocity=(0.0, 0.0, 0.0)).encode()
+    future = wire.State(sender=2, seq=2, send_time=time.time() + 30, k=10, meas_time=time.time() + 30, dim=2,
+                        position=(0.1, 0.2, 0.0), velocity=(0.0, 0.0, 0.0)).encode()
+    return {"short": bytes(raw[:40]), "nonfinite": bytes(nan), "version": bytes(version),
+            "id_mismatch": wrong_id, "future": future, "magic": b"garbage" * 12, "empty": b""}
+
+
+def test_malformed_messages_are_counted_and_dropped_while_the_loop_keeps_its_rate():
+    async def go():
+        cfg = make_config()
+        async with Fleet(cfg, ids=[1]) as f:
+            d = f.daemons[1]
+            bad = _bad_states()
+            t0, ticks0 = time.time(), d.stats.ticks
+            for _ in range(50):
+                for payload in bad.values():
+                    f.ground.publish(keys.state(f.prefix, 2), payload)
+                f.ground.publish(keys.cmd(f.prefix), b"\x00" * 7)
+                await asyncio.sleep(0.02)
+            rate = (d.stats.ticks - ticks0) / (time.time() - t0)
+            counts = d.drops.as_dict()
+            for reason in ("short", "nonfinite", "version", "id_mismatch", "future", "magic"):
+                assert counts.get(reason, 0) >= 50, (reason, counts)
+            assert 18 <= rate <= 21
+            assert 2 not in d.neighbours.links or d.neighbours.links[2].received == 0
+    run(go())
+
+
+def test_commands_from_anyone_but_the_ground_are_ignored():
+    async def go():
+        async with Fleet(make_config(), ids=[1]) as f:
+            f.cmd(wire.Command.TAKEOFF, sender=3, arg=0.5)
+            await asyncio.sleep(0.5)
+            assert f.phases()[1] == "CONNECTED"
+            assert f.daemons[1].drops.get("cmd_not_from_ground") >= 1
+    run(go())
+
+
+def test_mocap_loss_holds_then_lands():
+    async def go():
+        async with Fleet(make_config()) as f:
+            await f.takeoff()
+            await f.start()
+            f.fault(1, "mocap_off")
+            await f.until_phase("HOLD", 2, ids=[1])
+            await f.until_phase("FAILSAFE_LAND", 3, ids=[1])
+            await f.until(lambda: f.phases()[1] in ("LANDED", "CONNECTED"), 10, "landed")
+            assert not f.daemons[1].vehicle.state().in_air
+            assert all(f.phases()[i] == "FORMATION" for i in (2, 3, 4))
+    run(go())
+
+
+def test_mocap_back_within_the_timeout_returns_to_hover_not_formation():
+    async def go():
+        cfg = make_config(mocap_land_after=5.0)
+        async with Fleet(cfg, ids=[1]) as f:
+            await f.takeoff()
+            await f.start()
+            f.fault(1, "mocap_off")
+            await f.until_phase("HOLD", 2)
+            f.fault(1, "mocap_on")
+            await f.until_phase("HOVER", 2)
+    run(go())
+
+
+def test_pilot_takeover_stands_down_and_sends_nothing():
+    async def go():
+        async with Fleet(make_config(), ids=[1]) as f:
+            await f.takeoff()
+            await f.start()
+            v = f.daemons[1].vehicle
+            f.fault(1, "pilot_takeover")
+            await f.until_phase("STANDDOWN", 2)
+            n = v.setpoints_received
+            await asyncio.sleep(0.5)
+            assert v.setpoints_received == n
+            assert v.state().mode.value == "manual"
+    run(go())
+
+
+def test_vehicle_link_loss_leaves_the_autopilot_in_charge_then_lands_on_recovery():
+    async def go():
+        async with Fleet(make_config(), ids=[1]) as f:
+            await f.takeoff()
+            await f.start()
+            v = f.daemons[1].vehicle
+            f.fault(1, "link_loss")
+            await f.until_phase("FAILSAFE_LAND", 2)
+            assert f.daemons[1].sm.link_lost
+            f.fault(1, "link_restore")
+            await f.until(lambda: v.state().mode.value == "land", 3, "LAND re-issued")
+    run(go())
+
+
+def test_offboard_refused_stays_in_hover_with_the_reason():
+    async def go():
+        cfg = make_config()
+        v = sim_vehicle(cfg, 1, refuse_offboard=True)
+        async with Fleet(cfg, ids=[1], vehicles={1: v}) as f:
+            await f.takeoff()
+            epoch = time.time() + 0.5
+            f.cmd(wire.Command.START, epoch=math.ceil(epoch / cfg.T) * cfg.T)
+            await f.until(lambda: f.daemons[1].sm.offboard_refusal is not None, 5, "refusal recorded")
+            await f.until_phase("HOVER", 2)
+            assert "refused" in str(f.daemons[1].sm.offboard_refusal)
+            assert v.state().mode.value == "hold"
+    run(go())
+
+
+def test_geofence_breach_holds_then_lands():
+    async def go():
+        cfg = make_config()
+        cfg = cfg.model_copy(update={"safety": cfg.safety.model_copy(update={
+            "geofence": cfg.safety.geofence.model_copy(update={"min": [-0.9, -5.0, 0.0], "max": [5.0, 5.0, 3.0]})})})
+        async with Fleet(cfg, ids=[1]) as f:  # agent 1 alone: its circle point reaches x = -1
+            await f.takeoff()
+            await f.start()
+            await f.until_phase("HOLD", 10)
+            await f.until_phase("FAILSAFE_LAND", 3)
+    run(go())
+
+
+def test_stalled_loop_still_gives_the_vehicle_a_safe_setpoint():
+    async def go():
+        async with Fleet(make_config(), ids=[1]) as f:
+            await f.takeoff()
+            await f.start()
+            await asyncio.sleep(0.5)
+            d = f.daemons[1]
+            seen = []
+
+            def spy():
+                seen.append(np.array(d.vehicle._sp_v))
+            orig = d.vehicle.safe_setpoint_threadsafe
+            d.vehicle.safe_setpoint_threadsafe = lambda: (orig(), spy())
+            f.fault(1, "stall")  # blocks the loop thread for 1 s
+            await f.until_phase("HOLD", 4)
+            assert seen and np.allclose(seen[0], 0.0)
+    run(go())
+
+
+def test_kill_cuts_the_motors_from_formation():
+    async def go():
+        async with Fleet(make_config(), ids=[1]) as f:
+            await f.takeoff()
+            await f.start()
+            f.cmd(wire.Command.KILL)
+            await f.until_phase("KILLED", 2)
+            assert not f.daemons[1].vehicle.state().armed
+    run(go())
+
+
+def test_shutdown_in_the_air_lands_before_exiting():
+    async def go():
+        cfg = make_config()
+        bus = MemoryBus()
+        f = Fleet(cfg, ids=[1], bus=bus)
+        await f.ground.start()
+        d = f.daemons[1]
+        task = asyncio.create_task(d.run())
+        await f.until(lambda: d.stats.ticks > 2, 5)
+        await f.takeoff()
+        d._on_signal()
+        await f.until_phase("LANDING", 2)
+        code = await asyncio.wait_for(task, 15)
+        assert code == 0
+        assert not d.vehicle.state().in_air
+        await f.ground.close()
+    run(go())
+
+
+def test_set_formation_blends_into_the_new_shape():
+    async def go():
+        cfg = make_config()
+        async with Fleet(cfg) as f:
+            await f.takeoff()
+            await f.start()
+            f.cmd(wire.Command.SET_FORMATION, epoch=time.time() + 0.2, payload="{type: polygon, radius: 1.5, rotation_rate: 0.5}")
+            await asyncio.sleep(5.0)
+            d1 = f.daemons[1]
+            kappa = d1.clock.k_now() - d1.k0
+            from companion.core.formation import polygon, sample
+            want = sample(polygon(4, 1.5, rotation_rate=0.5), [kappa], cfg.T).hp[0]
+            got = sample(d1.formation, [kappa], cfg.T).hp[0]
+            np.testing.assert_allclose(got, want, atol=1e-9)
+            assert set(f.phases().values()) == {"FORMATION"}
+            assert f.formation_error() < 0.5
+    run(go())
+
+
+def test_bad_set_formation_is_rejected_and_the_formation_kept():
+    async def go():
+        async with Fleet(make_config(), ids=[1]) as f:
+            before = f.daemons[1].formation
+            f.cmd(wire.Command.SET_FORMATION, payload="{type: offsets, offsets: [[0, 0]]}")
+            await asyncio.sleep(0.3)
+            assert f.daemons[1].formation is before
+    run(go())
