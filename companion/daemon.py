@@ -24,6 +24,7 @@ an unexpected error in a tick is logged and makes the state machine land.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import signal
 import threading
@@ -92,7 +93,7 @@ class Watchdog(threading.Thread):
         self.armed = streaming
 
     def run(self) -> None:
-        while not self._stop.wait(self.timeout / 4):
+        while not self._stop.wait(self.timeout / 2):
             if self.armed and self.clock() - self.beat > self.timeout:
                 try:
                     self.vehicle.safe_setpoint_threadsafe()
@@ -149,6 +150,9 @@ class Daemon:
         self._last_health = 0.0
         self._last_u = np.zeros(self.dim)
         self._signals = 0
+        self._h_cache: dict[int, tuple] = {}
+        self._last_ping = 0.0
+        self._ping_period = 1.0
 
     # -------------------------------------------------------------- wiring
     def _home(self) -> np.ndarray:
@@ -169,8 +173,10 @@ class Daemon:
                 raise VehicleError(f"vehicle driver {driver!r} is not available in this release (use 'sim')")
             from .vehicle.sim import SimVehicle
 
-            self.vehicle = SimVehicle(plant=cfg.vehicle.plant, params=cfg.sim.realistic, T=cfg.T, home=self._home(),
-                                      seed=cfg.sim.seed + self.id)
+            # the ideal plant is exact under a zero-order hold, so it needs no finer step than T
+            dt = cfg.T if cfg.vehicle.plant == "ideal" else 0.01
+            self.vehicle = SimVehicle(plant=cfg.vehicle.plant, params=cfg.sim.realistic, T=cfg.T, dt=dt,
+                                      home=self._home(), seed=cfg.sim.seed + self.id)
         if self.mocap is None:
             from .mocap.sources import SimMocap, ZenohMocap
 
@@ -360,8 +366,17 @@ class Daemon:
 
     # ----------------------------------------------------------------- tick
     def _h(self, kappa: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        s = sample(self.formation, [max(kappa, 0)], self.T, exact=self.sc.exact)
-        return s.hp[0], s.hv[0], s.ha[0]
+        """h(kappa) of every agent; the last few samples are cached (neighbours' samples repeat)."""
+        kappa = max(kappa, 0)
+        hit = self._h_cache.get(kappa)
+        if hit is not None and hit[0] is self.formation:
+            return hit[1]
+        s = sample(self.formation, [kappa], self.T, exact=self.sc.exact)
+        value = (s.hp[0], s.hv[0], s.ha[0])
+        if len(self._h_cache) > 2 * self.cfg.delays.tau_max + 8:
+            self._h_cache.clear()
+        self._h_cache[kappa] = (self.formation, value)
+        return value
 
     def _in_neighbours(self, kappa: int) -> dict[int, float]:
         A = self.sc.schedule.adjacency_at(max(kappa, 0))
@@ -592,6 +607,8 @@ class Daemon:
             return 1
         if self.notifier is not None:
             self.notifier.ready(f"agent {self.id} ticking at {1 / self.T:g} Hz")
+            # WatchdogSec/2 as systemd recommends; 1 s when the unit sets no watchdog
+            self._ping_period = min(self.notifier.watchdog_interval() or 1.0, 1.0)
         ticker = Ticker(self.clock)
         self.stats.started = self.now()
         try:
@@ -603,7 +620,8 @@ class Daemon:
                 except Exception as exc:  # never crash in the air: log, land
                     log.exception("tick %d failed", k)
                     self._fire(S.Error(str(exc)), "tick failed")
-                if self.notifier is not None:
+                if self.notifier is not None and self.now() - self._last_ping >= self._ping_period:
+                    self._last_ping = self.now()
                     self.notifier.watchdog()
                 if self.sm.wants_exit:
                     break
@@ -611,7 +629,7 @@ class Daemon:
             if self.notifier is not None:
                 self.notifier.stopping("landing done, closing")
             await self._close()
-        log.info("exit: %s", self.stats.summary())
+        log.info("exit: %s", json.dumps(self.stats.summary()))
         return 0
 
 

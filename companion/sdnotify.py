@@ -171,6 +171,7 @@ class SdNotifier:
             try:
                 if self._sock is None:
                     self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                    self._sock.setblocking(False)  # a full receiver queue must never stall the control loop
                 self._sock.sendto(payload, self._address)
                 return True
             except OSError as exc:

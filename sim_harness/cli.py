@@ -96,6 +96,27 @@ def cmd_paper(args) -> int:
     return 0 if ok else 1
 
 
+def cmd_swarm(args) -> int:
+    from . import swarm
+
+    try:
+        cfg = load_config(args.config) if args.config else embedded_config()
+    except ConfigError as exc:
+        print(f"sim-harness: error: {exc.first()}", file=sys.stderr)
+        return 2
+    if args.plant:
+        cfg = cfg.model_copy(update={"vehicle": cfg.vehicle.model_copy(update={"plant": args.plant})})
+    out = Path(args.out)
+    try:
+        info = swarm.run(cfg, out, args.duration, figures=not args.no_figures)
+    except TimeoutError as exc:
+        print(f"sim-harness: swarm mission failed: {exc} (logs in {out})", file=sys.stderr)
+        return 1
+    print(f"swarm of {cfg.n} daemons flew {args.duration:g} s of formation; exit codes {info['exit_codes']}; "
+          f"records in {out / 'records'}")
+    return 0 if all(c == 0 for c in info["exit_codes"].values()) else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sim-harness", description="Simulate a companion swarm in one process.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
@@ -107,6 +128,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--sampling", choices=["exact", "literal"], help="override formation.sampling")
     r.add_argument("--no-figures", action="store_true")
     r.set_defaults(func=cmd_run)
+    sw = sub.add_parser("swarm", help="fly a whole swarm of real daemon processes on this machine")
+    sw.add_argument("--config", metavar="FILE", help="swarm.yaml (default: embedded paper_section4)")
+    sw.add_argument("--out", required=True, metavar="DIR")
+    sw.add_argument("--duration", type=float, default=20.0, metavar="S", help="seconds of formation (default 20)")
+    sw.add_argument("--plant", choices=["ideal", "realistic"], help="override vehicle.plant")
+    sw.add_argument("--no-figures", action="store_true")
+    sw.set_defaults(func=cmd_swarm)
     pp = sub.add_parser("paper", help="reproduce the paper's Section 4 with a report")
     pp.add_argument("--out", required=True, metavar="DIR")
     pp.set_defaults(func=cmd_paper)

@@ -53,6 +53,28 @@ def derive_config(cfg: SwarmConfig, out: Path, port: int) -> Path:
     return path
 
 
+def subset(cfg: SwarmConfig, n: int) -> SwarmConfig:
+    """The same swarm cut down to agents 1..n (edges and delays among them kept;
+    a graph left without edges becomes complete)."""
+    from companion.config import parse_config
+
+    if n >= cfg.n:
+        return cfg
+    data = cfg.model_dump(mode="json", exclude_none=True)
+    data["agents"] = [a for a in data["agents"] if a["id"] <= n]
+    data["delays"]["tau"] = [e for e in data["delays"].get("tau", []) if max(e[:2]) <= n]
+    for g in data["topology"]["graphs"].values():
+        if "edges" in g:
+            g["edges"] = [e for e in g["edges"] if max(e[:2]) <= n]
+            if not g["edges"]:
+                g.pop("edges")
+                g["kind"] = "complete"
+    f = data["formation"]
+    if f.get("type") == "circle" and "phases" in f:
+        f["phases"] = f["phases"][:n]
+    return parse_config(data)
+
+
 class Swarm:
     """Processes of one harness run; ``close()`` always ends every one of them."""
 

@@ -183,3 +183,21 @@ def test_watchdog_interval_none_for_invalid_usec(usec):
 
 def test_notifier_watchdog_interval_uses_its_environment():
     assert SdNotifier({"WATCHDOG_USEC": "3000000"}).watchdog_interval() == 1.5
+
+
+def test_a_full_receiver_queue_never_blocks_the_sender(tmp_path):
+    import socket as _socket
+    import time as _time
+
+    from companion.sdnotify import SdNotifier
+
+    path = tmp_path / "full.sock"
+    rx = _socket.socket(_socket.AF_UNIX, _socket.SOCK_DGRAM)
+    rx.bind(str(path))  # never read: the queue fills up
+    n = SdNotifier({"NOTIFY_SOCKET": str(path)})
+    t0 = _time.monotonic()
+    results = [n.watchdog() for _ in range(2000)]
+    assert _time.monotonic() - t0 < 2.0
+    assert results[0] is True and results[-1] is False
+    n.close()
+    rx.close()

@@ -1,0 +1,102 @@
+"""One daemon's timing, CPU and memory, as a real process on real zenoh.
+
+    python benchmarks/bench_daemon.py [--agents 1] [--duration 30] [--plant ideal|realistic]
+
+Runs the multi-process harness (a zenoh router, N `companion --id i`
+processes on the sim vehicle), flies `duration` s of formation, and reports
+per daemon: tick jitter (wake lateness after the tick instant: p50, p99,
+max), per-tick compute time, mocap-in to setpoint-out latency (p50, p99),
+CPU use of one core and resident memory during formation (from /proc).
+Targets: latency p99 < 1 ms, jitter p99 < 0.5 ms, < 2 % of one core, < 80 MB RSS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import re
+import signal
+import tempfile
+import time
+from pathlib import Path
+
+from companion import wire
+from companion.config import load_config
+from companion.ctl import start_epoch
+from sim_harness.swarm import Swarm, in_mode, subset
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+HZ = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / HZ
+
+
+def rss_mb(pid: int) -> float:
+    m = re.search(r"VmRSS:\s+(\d+) kB", Path(f"/proc/{pid}/status").read_text())
+    return int(m.group(1)) / 1024
+
+
+async def fly(swarm: Swarm, duration: float) -> dict:
+    F = wire.FlightMode
+    await swarm.wait_for(lambda v: len(v.states) == v.cfg.n, 30)
+    await swarm.command(wire.Command.TAKEOFF, arg=swarm.cfg.vehicle.takeoff_altitude)
+    await swarm.wait_for(in_mode(F.HOLD), 30)
+    epoch = start_epoch(swarm.cfg.T, 2.0, time.time())
+    await swarm.command(wire.Command.START, epoch=epoch)
+    await asyncio.sleep(epoch + 1.0 - time.time())
+    pids = {i: p.pid for i, p in swarm.agents.items()}
+    c0, t0 = {i: cpu_seconds(pid) for i, pid in pids.items()}, time.time()
+    await asyncio.sleep(duration)
+    c1, t1 = {i: cpu_seconds(pid) for i, pid in pids.items()}, time.time()
+    rss = {i: rss_mb(pid) for i, pid in pids.items()}
+    await swarm.command(wire.Command.LAND)
+    await swarm.wait_for(in_mode(F.LANDED, F.IDLE), 30)
+    return {i: {"cpu_percent": 100 * (c1[i] - c0[i]) / (t1 - t0), "rss_mb": rss[i]} for i in pids}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--agents", type=int, default=1)
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--plant", choices=["ideal", "realistic"], default="ideal")
+    ap.add_argument("--json", metavar="FILE")
+    args = ap.parse_args()
+    cfg = load_config(EXAMPLES / "paper_section4.yaml")
+    cfg = cfg.model_copy(update={
+        "vehicle": cfg.vehicle.model_copy(update={"plant": args.plant}),
+        "formation": cfg.formation.model_copy(update={"omega": 0.5}),
+        "agents": [a.model_copy(update={"initial": None}) for a in cfg.agents],
+    })
+    cfg = subset(cfg, args.agents)
+    out = Path(tempfile.mkdtemp(prefix="bench-daemon-"))
+    swarm = Swarm(cfg, out)
+    try:
+        swarm.start()
+        usage = asyncio.run(fly(swarm, args.duration))
+        swarm.signal_all(signal.SIGTERM)
+        swarm.wait_exit(30)
+    finally:
+        swarm.close()
+    rows = {}
+    for i in swarm.agents:
+        line = [ln for ln in (out / f"agent{i}.log").read_text().splitlines() if " exit: " in ln][-1]
+        stats = json.loads(line.split(" exit: ", 1)[1])
+        rows[i] = {**stats, **usage[i]}
+    print(f"{args.agents} daemon(s), {args.plant} sim vehicle, {args.duration:g} s of formation at 20 Hz")
+    print(f"{'agent':>5} {'jitter p50/p99/max ms':>24} {'compute p50/p99 ms':>19} {'latency p50/p99 ms':>19}"
+          f" {'CPU %':>6} {'RSS MB':>7}")
+    for i, r in rows.items():
+        j, c, lat = r["jitter_ms"], r["compute_ms"], r["mocap_to_setpoint_ms"]
+        print(f"{i:>5} {j['p50']:>8.3f}/{j['p99']:.3f}/{j['max']:.2f} {c['p50']:>10.3f}/{c['p99']:.3f}"
+              f" {lat['p50']:>10.3f}/{lat['p99']:.3f} {r['cpu_percent']:>6.2f} {r['rss_mb']:>7.1f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()

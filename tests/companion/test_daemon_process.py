@@ -1,0 +1,177 @@
+"""Real daemon processes on real zenoh (a router process on loopback), driven like an operator would."""
+
+import asyncio
+import json
+import signal
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from companion import keys, wire
+from companion.ctl import start_epoch
+from companion.record import read_record
+from companion.transport.zenoh_transport import ZenohTransport
+from sim_harness.swarm import Swarm, in_mode, mission, subset
+from tests.companion.daemon_harness import make_config
+
+F = wire.FlightMode
+
+
+@pytest.fixture
+def swarm_of(tmp_path):
+    made = []
+
+    def make(n, **safety):
+        s = Swarm(subset(make_config(**safety), n), tmp_path / f"swarm{len(made)}")
+        made.append(s)
+        return s
+    yield make
+    for s in made:
+        s.close()
+
+
+def run(coro, timeout=120):
+    return asyncio.run(asyncio.wait_for(coro, timeout))
+
+
+def _log(swarm, i):
+    return (swarm.out / f"agent{i}.log").read_text()
+
+
+def test_two_daemons_exchange_states_over_zenoh(swarm_of):
+    s = swarm_of(2)
+    s.start()
+
+    async def go():
+        view = await s.wait_for(lambda v: len(v.health) == 2 and all(len(h.edges) == 1 for h, _ in v.health.values()),
+                                30)
+        for i, (h, _) in view.health.items():
+            (edge,) = h.edges
+            assert edge.neighbour == 3 - i
+            assert 0 < edge.mean_ms < 20  # loopback: about a millisecond
+            assert edge.loss < 0.05
+    run(go())
+
+
+def test_four_daemons_fly_the_mission_over_zenoh_and_leave_records(swarm_of):
+    s = swarm_of(4)
+    s.start()
+    info = run(mission(s, 5.0, lead=1.0))
+    s.signal_all(signal.SIGTERM)
+    assert s.wait_exit(20) == {1: 0, 2: 0, 3: 0, 4: 0}
+    recs = [read_record(p) for p in s.records()]
+    assert len(recs) == 4
+    from companion.plot import formation_error
+
+    k, t, df = formation_error(recs)
+    df = df[np.isfinite(df)]  # the samples where every agent flew the formation
+    assert len(df) > 50
+    assert df[-1] < 0.5 * df[0]
+    ticks = [tk for tk in recs[0].ticks if tk.get("mode") == "FORMATION" and tk.get("neighbours")]
+    used = [n for tk in ticks for n in tk["neighbours"] if n["used"]]
+    assert used and all(0 <= n["tau"] <= 3 for n in used)
+    assert info["k0"] > 0
+
+
+class NotifyListener:
+    """A real AF_UNIX datagram socket standing in for systemd's, drained by a thread."""
+
+    def __init__(self, path):
+        import threading
+
+        self.path = str(path)
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(self.path)
+        self.sock.settimeout(0.2)
+        self.got: list[str] = []
+        self._stop = False
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while not self._stop:
+            try:
+                self.got.append(self.sock.recv(4096).decode())
+            except socket.timeout:
+                pass
+
+    def close(self) -> str:
+        self._stop = True
+        self.thread.join(2)
+        self.sock.close()
+        return "\n".join(self.got)
+
+
+def test_sigterm_in_formation_lands_then_exits_0_and_tells_systemd(swarm_of, tmp_path):
+    listener = NotifyListener(tmp_path / "notify.sock")
+    s = swarm_of(1)
+    s.env["NOTIFY_SOCKET"] = listener.path
+    s.start()
+
+    async def go():
+        await s.wait_for(lambda v: len(v.states) == 1, 30)
+        await s.command(wire.Command.TAKEOFF, arg=0.5)
+        await s.wait_for(in_mode(F.HOLD), 20)
+        await s.command(wire.Command.START, epoch=start_epoch(s.cfg.T, 1.0, time.time()))
+        await s.wait_for(in_mode(F.FORMATION), 10)
+        await asyncio.sleep(1.5)
+    run(go())
+    s.signal_all(signal.SIGTERM)
+    assert s.wait_exit(20) == {1: 0}
+    log = _log(s, 1)
+    assert "FORMATION -> LANDING: Shutdown" in log and "LANDING -> LANDED" in log
+    msgs = listener.close()
+    assert msgs.startswith("READY=1") and "WATCHDOG=1" in msgs and "STOPPING=1" in msgs
+    assert "STATUS=FORMATION" in msgs
+
+
+def test_mocap_stopping_in_a_running_daemon_holds_then_lands(swarm_of):
+    s = swarm_of(1)
+    s.start()
+
+    async def go():
+        await s.wait_for(lambda v: len(v.states) == 1, 30)
+        await s.command(wire.Command.TAKEOFF, arg=0.5)
+        await s.wait_for(in_mode(F.HOLD), 20)
+        await s.command(wire.Command.START, epoch=start_epoch(s.cfg.T, 0.5, time.time()))
+        await s.wait_for(in_mode(F.FORMATION), 10)
+        tr = ZenohTransport(s.load().transport)
+        async with tr:
+            await asyncio.sleep(0.5)
+            tr.publish(keys.sim_fault(s.cfg.transport.key_prefix or s.cfg.swarm, 1), b"mocap_off")
+            await asyncio.sleep(0.5)
+    run(go())
+    assert s.wait_exit(0.1) == {1: None}  # still running
+    deadline = time.time() + 15
+    while time.time() < deadline and "FAILSAFE_LAND -> LANDED" not in _log(s, 1):
+        time.sleep(0.2)
+    log = _log(s, 1)
+    assert "FORMATION -> HOLD: MocapLost" in log
+    assert "HOLD -> FAILSAFE_LAND: MocapLostLong" in log
+    assert "FAILSAFE_LAND -> LANDED" in log
+
+
+def test_daemon_with_a_bad_config_exits_2_with_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    bad = tmp_path / "swarm.yaml"
+    bad.write_text("swarm: x\nT: fast\n")
+    r = subprocess.run([sys.executable, "-m", "companion.cli", "--id", "1", "--config", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "T" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_daemon_with_an_unknown_id_exits_2(tmp_path):
+    import subprocess
+    import sys
+
+    from tests.conftest import EXAMPLES
+
+    r = subprocess.run([sys.executable, "-m", "companion.cli", "--id", "9", "--config",
+                        str(EXAMPLES / "paper_section4.yaml")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--id 9" in r.stderr
+
+
