@@ -151,6 +151,7 @@ class Daemon:
         self._last_u = np.zeros(self.dim)
         self._signals = 0
         self._h_cache: dict[int, tuple] = {}
+        self.sync = None
         self._last_ping = 0.0
         self._ping_period = 1.0
 
@@ -189,6 +190,12 @@ class Daemon:
         self.transport.subscribe(keys.cmd(self.prefix), self._on_cmd)
         await self.mocap.start()
         await self.vehicle.connect(cfg.vehicle.connect_timeout)
+        from .timesync import ClockSync
+
+        self.sync = ClockSync(self.transport, self.prefix, self.id, clock=self.now,
+                              warn_offset=cfg.safety.clock_offset_warn)
+        self.sync.serve()
+        self._spawn(self.sync.run([a.id for a in cfg.agents if a.id != self.id], period=2.0))
         if hasattr(self.vehicle, "pilot_takeover"):  # the sim vehicle: accept simulated faults
             self.transport.subscribe(keys.sim_fault(self.prefix, self.id), self._on_sim_fault)
         self.watchdog = Watchdog(self.vehicle, cfg.safety.watchdog_timeout)
@@ -571,15 +578,24 @@ class Daemon:
             msg = wire.Health(sender=self.id, seq=self.seq.next(wire.Kind.HEALTH), send_time=self.now(), mode=mode,
                               flags=self._flags(), missed_deadlines=min(self.stats.missed, 2 ** 32 - 1),
                               jitter_p99_ms=float(np.nan_to_num(s["jitter_ms"]["p99"])),
-                              loop_rate_hz=float(self._rate()), clock_offset_s=0.0,
+                              loop_rate_hz=float(self._rate()), clock_offset_s=self._worst_offset(),
                               edges=tuple(self.neighbours.stats(k, active))[:255])
             self.transport.publish(keys.health(self.prefix, self.id), msg.encode())
         except (wire.WireError, ValueError) as exc:
             self._event("health_not_sent", str(exc))
         if self.recorder is not None:
-            self.recorder.health({**s, "drops": self.drops.as_dict(), "phase": self.sm.phase.name}, self.now())
+            offsets = {} if self.sync is None else {str(j): {"offset_ms": o * 1e3, "delay_ms": d * 1e3}
+                                                     for j, (o, d, _) in self.sync.offsets().items()}
+            self.recorder.health({**s, "drops": self.drops.as_dict(), "phase": self.sm.phase.name,
+                                  "clock_offsets": offsets,
+                                  "edges": [e.__dict__ for e in self.neighbours.stats(k, active)]}, self.now())
         if self.notifier is not None:
             self.notifier.status(f"{self.sm.phase.name} k={k} jitter_p99={s['jitter_ms']['p99']:.2f}ms")
+
+    def _worst_offset(self) -> float:
+        """The peer clock offset of largest magnitude (s), 0 before any estimate."""
+        offsets = [o for o, _, _ in self.sync.offsets().values()] if self.sync is not None else []
+        return float(max(offsets, key=abs)) if offsets else 0.0
 
     def _rate(self) -> float:
         elapsed = self.now() - self.stats.started

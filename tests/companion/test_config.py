@@ -14,7 +14,8 @@ def _bad(text: str) -> list[str]:
     return exc.value.lines
 
 
-@pytest.mark.parametrize("path", sorted(EXAMPLES.glob("*.yaml")), ids=lambda p: p.name)
+@pytest.mark.parametrize("path", sorted(EXAMPLES.glob("*.yaml")) + [EXAMPLES.parent / "deploy" / "swarm.yaml"],
+                         ids=lambda p: p.name)
 def test_every_example_config_is_valid(path):
     cfg = load_config(path)
     assert cfg.n >= 4

@@ -310,3 +310,23 @@ def test_bad_set_formation_is_rejected_and_the_formation_kept():
             await asyncio.sleep(0.3)
             assert f.daemons[1].formation is before
     run(go())
+
+
+def test_a_peer_clock_offset_is_measured_and_warned_about(caplog):
+    async def go():
+        cfg = make_config()
+        bus = MemoryBus()
+        f = Fleet(cfg, ids=[1, 2], bus=bus)
+        f.daemons[2] = type(f.daemons[1])(cfg, 2, transport=bus.transport("agent2b"),
+                                          clock=lambda: time.time() + 0.03)
+        async with f:
+            await f.until(lambda: 2 in f.daemons[1].sync.offsets(), 6, "offset estimate")
+            offset, delay, _ = f.daemons[1].sync.offsets()[2]
+            assert offset == pytest.approx(0.03, abs=0.003)
+            assert f.daemons[1]._worst_offset() == pytest.approx(0.03, abs=0.003)
+            await f.until(lambda: any("clock of agent 2 is off by +" in r.getMessage() for r in caplog.records),
+                          6, "the warning")
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="companion.timesync"):
+        run(go())

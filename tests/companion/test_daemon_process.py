@@ -175,3 +175,50 @@ def test_daemon_with_an_unknown_id_exits_2(tmp_path):
     assert r.returncode == 2 and "--id 9" in r.stderr
 
 
+
+
+def test_ctl_status_and_monitor_show_the_running_swarm(swarm_of):
+    import subprocess
+    import sys
+
+    s = swarm_of(2)
+    s.start()
+    run(s.wait_for(lambda v: len(v.states) == 2, 30))
+    base = [sys.executable, "-m", "companion.cli", "ctl"]
+    r = subprocess.run(base + ["status", "--config", str(s.config_path), "--wait", "2"], capture_output=True,
+                       text=True, timeout=60, env={**s.env, "COLUMNS": "160"})
+    assert r.returncode == 0, r.stderr
+    assert "2/2 agents heard" in r.stdout and "IDLE" in r.stdout
+    r = subprocess.run(base + ["monitor", "--config", str(s.config_path), "--duration", "1.5"], capture_output=True,
+                       text=True, timeout=60, env={**s.env, "COLUMNS": "160"})
+    assert r.returncode == 0, r.stderr
+    assert "agents heard" in r.stdout
+
+
+def test_ctl_status_exits_1_when_agents_are_missing(swarm_of):
+    import subprocess
+    import sys
+
+    s = swarm_of(2)
+    s.start(ids=[1])
+    run(s.wait_for(lambda v: len(v.states) == 1, 30))
+    r = subprocess.run([sys.executable, "-m", "companion.cli", "ctl", "status", "--config", str(s.config_path),
+                        "--wait", "1.5"], capture_output=True, text=True, timeout=60, env={**s.env, "COLUMNS": "160"})
+    assert r.returncode == 1 and "1/2 agents heard" in r.stdout and "not heard" in r.stdout
+
+
+def test_companion_plot_draws_the_papers_figures_from_records(swarm_of, tmp_path):
+    import subprocess
+    import sys
+
+    s = swarm_of(2)
+    s.start()
+    run(mission(s, 2.0, lead=0.5))
+    s.signal_all(signal.SIGTERM)
+    s.wait_exit(20)
+    out = tmp_path / "figs"
+    r = subprocess.run([sys.executable, "-m", "companion.cli", "plot", *map(str, s.records()), "--out", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in out.glob("*.png")) == ["fig5_positions.png", "fig6_velocity_agent1.png",
+                                                         "fig7_input_agent1.png", "fig8_formation_error.png"]
