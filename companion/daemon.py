@@ -24,6 +24,7 @@ an unexpected error in a tick is logged and makes the state machine land.
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import signal
@@ -621,6 +622,8 @@ class Daemon:
             log.error("start-up failed: %s", exc)
             await self._close()
             return 1
+        gc.collect()
+        gc.freeze()  # start-up objects (modules, config, numpy) leave the collector's scans: shorter pauses
         if self.notifier is not None:
             self.notifier.ready(f"agent {self.id} ticking at {1 / self.T:g} Hz")
             # WatchdogSec/2 as systemd recommends; 1 s when the unit sets no watchdog

@@ -26,8 +26,9 @@ def make_config(**safety):
         text = text.replace(f", initial: {init}", "")
     text = text.replace("omega: 3.14", "omega: 0.5")
     cfg = parse_config_text(text)
+    # watchdog 0.5 s: a loaded 2-core CI machine running a whole swarm can pause a process for 0.2 s
     sf = {"mocap_timeout": 0.3, "mocap_land_after": 1.0, "hold_before_land": 1.0, "min_separation": 0.2,
-          **safety}
+          "watchdog_timeout": 0.5, **safety}
     return cfg.model_copy(update={
         "vehicle": cfg.vehicle.model_copy(update={"plant": "ideal", "takeoff_altitude": 0.5}),
         "safety": cfg.safety.model_copy(update=sf),
