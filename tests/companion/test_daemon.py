@@ -330,3 +330,21 @@ def test_a_peer_clock_offset_is_measured_and_warned_about(caplog):
 
     with caplog.at_level(logging.WARNING, logger="companion.timesync"):
         run(go())
+
+
+def test_an_exception_in_a_tick_lands_and_the_loop_keeps_ticking():
+    async def go():
+        async with Fleet(make_config(), ids=[1]) as f:
+            await f.takeoff()
+            await f.start()
+            d = f.daemons[1]
+
+            def broken(*a, **k):
+                raise RuntimeError("injected bug")
+            d._formation_setpoint = broken
+            await f.until_phase("FAILSAFE_LAND", 2)
+            ticks = d.stats.ticks
+            await asyncio.sleep(0.5)
+            assert d.stats.ticks >= ticks + 8
+            await f.until(lambda: not d.vehicle.state().in_air, 10, "on the ground")
+    run(go())
