@@ -39,16 +39,17 @@ def make_config(**safety):
 class Fleet:
     """N daemons + a ground transport on one MemoryBus, in the running loop."""
 
-    def __init__(self, cfg, ids=None, *, bus=None, vehicles=None, recorders=None):
+    def __init__(self, cfg, ids=None, *, bus=None, vehicles=None, recorders=None, transports=None, ground=None):
+        """transports / ground: real transports to use instead of the memory bus."""
         self.cfg = cfg
         self.bus = bus or MemoryBus()
         self.ids = list(ids or range(1, cfg.n + 1))
         self.daemons = {}
         for i in self.ids:
             v = (vehicles or {}).get(i)
-            self.daemons[i] = Daemon(cfg, i, transport=self.bus.transport(f"agent{i}"), vehicle=v,
-                                     recorder=(recorders or {}).get(i))
-        self.ground = self.bus.transport("ground")
+            tr = (transports or {}).get(i) or self.bus.transport(f"agent{i}")
+            self.daemons[i] = Daemon(cfg, i, transport=tr, vehicle=v, recorder=(recorders or {}).get(i))
+        self.ground = ground or self.bus.transport("ground")
         self.tasks = {}
         self.seq = wire.SeqCounter()
         self.prefix = cfg.transport.key_prefix or cfg.swarm
