@@ -348,3 +348,27 @@ def test_an_exception_in_a_tick_lands_and_the_loop_keeps_ticking():
             assert d.stats.ticks >= ticks + 8
             await f.until(lambda: not d.vehicle.state().in_air, 10, "on the ground")
     run(go())
+
+
+def test_zenoh_mocap_poses_in_optitrack_frame_become_the_enu_state():
+    async def go():
+        cfg = make_config()
+        cfg = cfg.model_copy(update={"mocap": cfg.mocap.model_copy(update={"driver": "zenoh"})})
+        async with Fleet(cfg, ids=[1]) as f:
+            d = f.daemons[1]
+            heard = []
+            f.ground.subscribe(keys.state(f.prefix, 1), lambda k, p, t: heard.append(wire.decode(wire.Kind.STATE, p)))
+            seq = wire.SeqCounter()
+            for n in range(20):
+                now = time.time()
+                m = wire.Mocap(sender=1, seq=seq.next(wire.Kind.MOCAP), send_time=now, frame=wire.Frame.OPTITRACK_YUP,
+                               meas_time=now, position=(0.5, 1.5, -1.0), quaternion=(1.0, 0.0, 0.0, 0.0))
+                f.ground.publish(keys.mocap(f.prefix, 1), m.encode())
+                forged = wire.Mocap(sender=2, seq=n, send_time=now, frame=wire.Frame.ENU, meas_time=now,
+                                    position=(9.0, 9.0, 9.0), quaternion=(1.0, 0.0, 0.0, 0.0))
+                f.ground.publish(keys.mocap(f.prefix, 1), forged.encode())
+                await asyncio.sleep(0.05)
+            assert heard, "no state published"
+            np.testing.assert_allclose(heard[-1].position[:2], [0.5, 1.0])  # ENU x, y; axes = 2
+            assert d.drops.get("id_mismatch") >= 10
+    run(go())
