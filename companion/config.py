@@ -70,6 +70,9 @@ class AgentVehicle(Strict):
     driver: Literal["sim", "mavsdk"] | None = None
     connection: str | None = Field(None, description="MAVLink connection for this agent, e.g. udpin://0.0.0.0:14541")
     system_id: int | None = Field(None, ge=1, le=255, description="expected autopilot MAVLink system id")
+    origin: list[Finite] | None = Field(
+        None, description="ENU position (m) of this vehicle's local-frame origin in the swarm frame; "
+                          "with mocap.driver: vehicle (e.g. PX4 SITL instances that each start at their own origin)")
 
 
 class AgentMocap(Strict):
@@ -265,7 +268,11 @@ class VehicleConfig(Strict):
 
 
 class MocapConfig(Strict):
-    driver: Literal["sim", "zenoh"] = "sim"
+    """Where the agent's own state comes from: ``zenoh`` (MOCAP poses from the
+    ground's mocap bridge), ``sim`` (the in-process sim vehicle) or ``vehicle``
+    (the autopilot's own local position estimate, e.g. PX4 SITL without mocap)."""
+
+    driver: Literal["sim", "zenoh", "vehicle"] = "sim"
     frame: Literal["enu", "ned", "optitrack_yup"] = "enu"
     rate_hz: Positive = 20.0
     velocity_source: Literal["estimator", "vehicle"] = "estimator"

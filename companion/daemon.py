@@ -52,6 +52,7 @@ log = logging.getLogger("companion")
 HEIGHT_P = 1.0  # height hold for axes = 2: v_z = HEIGHT_P (z_ref - z)
 HOLD_P = 0.95  # position hold while streaming (HOVER): v = HOLD_P (p_ref - p), as PX4's MPC_XY_P
 GROUND_ID = 0  # the ground station's sender id
+TAKEOVER_SETTLE = 2.0  # s after a mode command before a different autopilot mode counts as a takeover
 
 
 @dataclass
@@ -152,6 +153,7 @@ class Daemon:
         self._last_u = np.zeros(self.dim)
         self._signals = 0
         self._h_cache: dict[int, tuple] = {}
+        self._takeover_ticks = 0
         self.sync = None
         self._last_ping = 0.0
         self._ping_period = 1.0
@@ -169,10 +171,12 @@ class Daemon:
             from .transport.zenoh_transport import ZenohTransport
 
             self.transport = ZenohTransport(cfg.transport)
+        agent = cfg.agents[self._agent_index()]
+        if self.vehicle is None and (agent.vehicle.driver or cfg.vehicle.driver) == "mavsdk":
+            from .vehicle.mavsdk_driver import MavsdkVehicle
+
+            self.vehicle = MavsdkVehicle(cfg.vehicle, self.id, connection=agent.vehicle.connection)
         if self.vehicle is None:
-            driver = cfg.agents[self._agent_index()].vehicle.driver or cfg.vehicle.driver
-            if driver != "sim":
-                raise VehicleError(f"vehicle driver {driver!r} is not available in this release (use 'sim')")
             from .vehicle.sim import SimVehicle
 
             # the ideal plant is exact under a zero-order hold, so it needs no finer step than T
@@ -180,12 +184,20 @@ class Daemon:
             self.vehicle = SimVehicle(plant=cfg.vehicle.plant, params=cfg.sim.realistic, T=cfg.T, dt=dt,
                                       home=self._home(), seed=cfg.sim.seed + self.id)
         if self.mocap is None:
-            from .mocap.sources import SimMocap, ZenohMocap
+            from .mocap.sources import SimMocap, VehicleMocap, ZenohMocap
 
             if cfg.mocap.driver == "sim":
+                if not hasattr(self.vehicle, "measure"):
+                    raise VehicleError("mocap driver 'sim' needs the sim vehicle; use 'zenoh' or 'vehicle'")
                 self.mocap = SimMocap(self.vehicle, clock=self.now)
+            elif cfg.mocap.driver == "vehicle":
+                self.mocap = VehicleMocap(self.vehicle, agent.vehicle.origin, clock=self.now)
             else:
-                self.mocap = ZenohMocap(self.transport, self.prefix, self.id, self.drops, clock=self.now)
+                forward = getattr(self.vehicle, "forward_mocap", None)
+                if cfg.vehicle.mocap_forward == "none":
+                    forward = None
+                self.mocap = ZenohMocap(self.transport, self.prefix, self.id, self.drops, clock=self.now,
+                                        on_pose=forward)
         await self.transport.start()
         self.transport.subscribe(keys.all_states(self.prefix), self._on_state)
         self.transport.subscribe(keys.cmd(self.prefix), self._on_cmd)
@@ -346,11 +358,15 @@ class Daemon:
                     self._offboard = False
                     await v.land()
                 elif action == S.Action.STOP_OFFBOARD:
-                    # stop streaming only: switching the autopilot's mode here would fight a pilot
+                    # stop streaming only (the driver switches no mode: that would fight a pilot)
                     self._offboard = False
+                    await v.stop_offboard()
                 elif action == S.Action.KILL:
                     self._offboard = False
                     await v.kill()
+                if action in (S.Action.TAKEOFF, S.Action.START_OFFBOARD, S.Action.HOLD, S.Action.LAND):
+                    # the takeover check counts from when the vehicle accepted the mode, not when we asked
+                    self.sm.commanded_at = self.now()
             except VehicleError as exc:
                 self._event("vehicle_refused", f"{action.name}: {exc}")
                 if action == S.Action.START_OFFBOARD:
@@ -404,18 +420,22 @@ class Daemon:
         elif self.sm.link_lost:
             self._fire(S.LinkRecovered(vs.mode.value))
         if vs.connected:
-            if self._offboard and vs.mode != AutopilotMode.OFFBOARD and self.sm.is_airborne:
-                self._offboard = False
-                self._fire(S.PilotTakeover(vs.mode.value), f"autopilot mode is {vs.mode.value}, not offboard")
-            elif vs.mode == AutopilotMode.MANUAL and self.sm.is_airborne:
-                self._fire(S.PilotTakeover(vs.mode.value), "a pilot switched to a manual mode")
-            if self.sm.phase == S.Phase.TAKEOFF and vs.in_air and vs.mode == AutopilotMode.HOLD:
-                self._fire(S.ReachedAltitude())
             if self.sm.phase in (S.Phase.LANDING, S.Phase.FAILSAFE_LAND, S.Phase.STANDDOWN, S.Phase.KILLED) \
                     and not vs.armed and not vs.in_air:
                 self._fire(S.Landed())
             if self.sm.phase == S.Phase.LANDED and not vs.armed:
                 self._fire(S.Disarmed())
+            if self.sm.phase == S.Phase.TAKEOFF and vs.in_air and vs.mode == AutopilotMode.HOLD:
+                self._fire(S.ReachedAltitude())
+            # A mode we did not command, seen on two ticks in a row and at least TAKEOVER_SETTLE after our own
+            # command (PX4 reports its mode in the 1 Hz heartbeat): a pilot or PX4 took over.
+            if vs.armed and self.sm.takeover_suspected(vs.mode, now, settle=TAKEOVER_SETTLE):
+                self._takeover_ticks += 1
+                if self._takeover_ticks >= 2:
+                    self._offboard = False
+                    self._fire(S.PilotTakeover(vs.mode.value), f"autopilot mode is {vs.mode.value}")
+            else:
+                self._takeover_ticks = 0
         if pose is not None and self.sm.is_airborne:
             why = self.geofence.breach(pose.position)
             if why:

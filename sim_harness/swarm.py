@@ -36,17 +36,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def derive_config(cfg: SwarmConfig, out: Path, port: int) -> Path:
+def derive_config(cfg: SwarmConfig, out: Path, port: int, *, keep_vehicles: bool = False) -> Path:
     """The config every process of the harness reads: client mode to the local
-    router, sim vehicles and mocap, records under out/records."""
+    router, records under out/records, and (unless keep_vehicles) sim vehicles and mocap."""
     data = cfg.model_dump(mode="json", exclude_none=True)
     data["transport"] = {**data.get("transport", {}), "mode": "client",
                          "connect": [f"tcp/127.0.0.1:{port}"], "listen": []}
-    data["vehicle"] = {**data.get("vehicle", {}), "driver": "sim"}
-    for a in data["agents"]:
-        a.get("vehicle", {}).pop("driver", None)
-        a.get("vehicle", {}).pop("connection", None)
-    data["mocap"] = {**data.get("mocap", {}), "driver": "sim"}
+    if not keep_vehicles:
+        data["vehicle"] = {**data.get("vehicle", {}), "driver": "sim"}
+        for a in data["agents"]:
+            a.get("vehicle", {}).pop("driver", None)
+            a.get("vehicle", {}).pop("connection", None)
+        data["mocap"] = {**data.get("mocap", {}), "driver": "sim"}
     data["logging"] = {**data.get("logging", {}), "record": True, "record_dir": str(out / "records")}
     path = out / "swarm.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
@@ -78,12 +79,13 @@ def subset(cfg: SwarmConfig, n: int) -> SwarmConfig:
 class Swarm:
     """Processes of one harness run; ``close()`` always ends every one of them."""
 
-    def __init__(self, cfg: SwarmConfig, out: Path, *, python: str = sys.executable, env: dict | None = None):
+    def __init__(self, cfg: SwarmConfig, out: Path, *, python: str = sys.executable, env: dict | None = None,
+                 keep_vehicles: bool = False):
         self.cfg = cfg
         self.out = out
         out.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
-        self.config_path = derive_config(cfg, out, self.port)
+        self.config_path = derive_config(cfg, out, self.port, keep_vehicles=keep_vehicles)
         self.python = python
         self.env = {**os.environ, **(env or {})}
         self.router: subprocess.Popen | None = None

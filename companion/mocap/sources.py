@@ -46,11 +46,36 @@ class SimMocap(MocapSource):
                     np.asarray(v, float))
 
 
+class VehicleMocap(MocapSource):
+    """The autopilot's own local position and velocity as the agent's state,
+    shifted by ``origin`` (where that vehicle's local frame starts in the swarm frame)."""
+
+    def __init__(self, vehicle, origin=None, clock=time.time):
+        self.vehicle = vehicle
+        self.origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=float)
+        self.clock = clock
+
+    async def start(self) -> None:
+        pass
+
+    async def close(self) -> None:
+        pass
+
+    def latest(self) -> Pose | None:
+        st = self.vehicle.state()
+        if not st.connected or not np.all(np.isfinite(st.position)):
+            return None
+        v = st.velocity if np.all(np.isfinite(st.velocity)) else None
+        return Pose(st.time, self.clock(), st.position + self.origin, np.array([1.0, 0.0, 0.0, 0.0]), v)
+
+
 class ZenohMocap(MocapSource):
-    """MOCAP messages for this agent over the transport, converted to ENU."""
+    """MOCAP messages for this agent over the transport, converted to ENU.
+    ``on_pose`` (if given) is called with each accepted pose, e.g. to forward
+    it to PX4's EKF2 at the mocap rate."""
 
     def __init__(self, transport, prefix: str, agent_id: int, drops: wire.DropCounter, clock=time.time,
-                 future_tolerance: float = 0.05):
+                 future_tolerance: float = 0.05, on_pose=None):
         self.transport = transport
         self.key = keys.mocap(prefix, agent_id)
         self.agent_id = agent_id
@@ -59,6 +84,7 @@ class ZenohMocap(MocapSource):
         self.future_tolerance = future_tolerance
         self._latest: Pose | None = None
         self.received = 0
+        self.on_pose = on_pose
 
     async def start(self) -> None:
         self.transport.subscribe(self.key, self._on_sample)
@@ -83,6 +109,11 @@ class ZenohMocap(MocapSource):
         self._latest = Pose(msg.meas_time, recv_time, frames.position_to_enu(msg.position, frame),
                             frames.quaternion_to_enu(msg.quaternion, frame))
         self.received += 1
+        if self.on_pose is not None:
+            try:
+                self.on_pose(self._latest)
+            except Exception:  # forwarding must never break the pose intake
+                log.exception("forwarding a mocap pose failed")
 
     def latest(self) -> Pose | None:
         return self._latest

@@ -75,7 +75,8 @@ class Vehicle(abc.ABC):
 
     @abc.abstractmethod
     async def stop_offboard(self) -> None:
-        """Stop streaming setpoints (the autopilot's own logic takes over)."""
+        """Stop streaming setpoints without changing the autopilot's mode (a pilot may have taken over;
+        PX4's own offboard-loss failsafe acts if it is still in OFFBOARD)."""
 
     @abc.abstractmethod
     async def hold(self) -> None:

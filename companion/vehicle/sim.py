@@ -155,8 +155,9 @@ class SimVehicle(Vehicle):
         self._mode = AutopilotMode.OFFBOARD
 
     async def stop_offboard(self) -> None:
-        if self._mode == AutopilotMode.OFFBOARD:
-            await self.hold()
+        """Stop streaming; switch no mode (as the MAVSDK driver: a pilot may be flying)."""
+        with self._lock:
+            self._sp_time = -np.inf
 
     async def hold(self) -> None:
         self._check_link("hold")

@@ -108,9 +108,11 @@ class Fleet:
         total = 0.0
         for i, d in self.daemons.items():
             st = d.vehicle.state()
+            pose = d.mocap.latest()  # the swarm-frame position (a PX4 local frame is shifted by its origin)
+            p = pose.position if pose is not None else st.position
+            v = pose.velocity if pose is not None and pose.velocity is not None else st.velocity
             dim = self.cfg.axes
-            total += float(np.sum((st.position[:dim] - h.hp[0, i - 1]) ** 2)
-                           + np.sum((st.velocity[:dim] - h.hv[0, i - 1]) ** 2))
+            total += float(np.sum((p[:dim] - h.hp[0, i - 1]) ** 2) + np.sum((v[:dim] - h.hv[0, i - 1]) ** 2))
         return total ** 0.5
 
 

@@ -184,7 +184,7 @@ def test_pilot_takeover_stands_down_and_sends_nothing():
             await f.start()
             v = f.daemons[1].vehicle
             f.fault(1, "pilot_takeover")
-            await f.until_phase("STANDDOWN", 2)
+            await f.until_phase("STANDDOWN", 4)  # takeovers count from 2 s after our own mode command
             n = v.setpoints_received
             await asyncio.sleep(0.5)
             assert v.setpoints_received == n

@@ -1,0 +1,208 @@
+"""The daemon flying PX4 stand-ins through the real MAVSDK library.
+
+The same Daemon as with the sim vehicle; the only change is the config's
+vehicle.driver: mavsdk (and mocap.driver: vehicle, since the stand-ins have
+no mocap: the agents' state is PX4's own local position, shifted by each
+vehicle's origin in the swarm frame)."""
+
+import asyncio
+
+import signal
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from companion import frames, wire
+from companion.ctl import start_epoch
+from sim_harness.px4_standin import PX4StandIn
+from sim_harness.swarm import Swarm, in_mode, subset
+from tests.companion.daemon_harness import Fleet, make_config
+
+FAST = {"LNDMC_TRIG_TIME": 0.3, "COM_DISARM_LAND": 0.5}
+TM_VEL_ACC = 0x0800
+DO_SET_MODE = 176
+ORIGINS = [[0.8, -0.4, 0.0], [-0.7, 0.7, 0.0], [-0.5, -0.8, 0.0], [0.6, -0.7, 0.0]]
+
+
+def free_instances(n: int, first: int = 150) -> list[int]:
+    out = []
+    for i in range(first, 254):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.bind(("0.0.0.0", 14540 + i))
+            out.append(i)
+        except OSError:
+            pass
+        finally:
+            s.close()
+        if len(out) == n:
+            return out
+    raise RuntimeError("no free UDP ports for the stand-ins")
+
+
+def px4_config(n: int, instances: list[int], **safety):
+    cfg = subset(make_config(**safety), n)
+    agents = [a.model_copy(update={"vehicle": a.vehicle.model_copy(update={
+        "connection": f"udpin://0.0.0.0:{14540 + inst}", "origin": ORIGINS[a.id - 1]})})
+        for a, inst in zip(cfg.agents, instances)]
+    return cfg.model_copy(update={
+        "agents": agents,
+        "vehicle": cfg.vehicle.model_copy(update={"driver": "mavsdk", "connect_timeout": 15.0, "offboard_retries": 0}),
+        "mocap": cfg.mocap.model_copy(update={"driver": "vehicle", "velocity_source": "vehicle"}),
+    })
+
+
+@pytest.fixture
+def standins():
+    made = []
+
+    def make(n, **kw):
+        inst = free_instances(n)
+        for i in inst:
+            made.append(PX4StandIn(i, plant="ideal", local_port=0, params=FAST, **kw).start())
+        return inst, made[-n:]
+    yield make
+    for s in made:
+        s.stop()
+
+
+def run(coro, timeout=120):
+    return asyncio.run(asyncio.wait_for(coro, timeout))
+
+
+def test_two_px4_standins_fly_the_formation_and_land(standins):
+    inst, px4 = standins(2)
+    cfg = px4_config(2, inst)
+
+    async def go():
+        async with Fleet(cfg) as f:
+            await f.until(lambda: all(d.vehicle.state().connected for d in f.daemons.values()), 15, "connected")
+            await f.takeoff()
+            assert all(p.mode == "AUTO_LOITER" and p.armed for p in px4)
+            await f.start()
+            df0 = f.formation_error()
+            await asyncio.sleep(6.0)
+            assert set(f.phases().values()) == {"FORMATION"}
+            assert all(p.mode == "OFFBOARD" for p in px4)
+            t1 = time.monotonic()
+            await asyncio.sleep(1.0)
+            for p, d in zip(px4, f.daemons.values()):
+                recent = p.setpoints_since(t1)
+                assert all(s.type_mask == TM_VEL_ACC for s in recent)
+                assert 19 <= len(recent) <= 45  # 20 Hz from the daemon, plus MAVSDK's own re-sends
+                last = recent[-1]
+                v_enu = frames.enu_to_ned(np.asarray(last.velocity))  # the map is its own inverse
+                assert np.all(np.isfinite(last.velocity)) and np.all(np.isfinite(last.acceleration))
+                assert np.linalg.norm(v_enu[:2]) < 3.5
+            assert f.formation_error() < 0.3 * df0
+            f.cmd(wire.Command.LAND)
+            await f.until(lambda: all(not p.armed for p in px4), 20, "disarmed")
+            await f.until(lambda: all(ph in ("LANDED", "CONNECTED") for ph in f.phases().values()), 5, "landed")
+    run(go())
+
+
+def test_a_pilot_switching_mode_on_px4_makes_the_daemon_stand_down(standins):
+    inst, (px4,) = standins(1)
+
+    async def go():
+        async with Fleet(px4_config(1, inst)) as f:
+            await f.until(lambda: f.daemons[1].vehicle.state().connected, 15, "connected")
+            await f.takeoff()
+            await f.start()
+            await asyncio.sleep(1.0)
+            assert px4.mode == "OFFBOARD"
+            px4.pilot_mode_switch("POSCTL")
+            await f.until_phase("STANDDOWN", 3)
+            await asyncio.sleep(0.5)
+            t = time.monotonic()
+            await asyncio.sleep(1.0)
+            assert px4.setpoints_since(t) == []  # nothing sent: never fight the pilot
+            assert px4.mode == "POSCTL"
+    run(go())
+
+
+def test_a_lost_mavlink_link_leaves_px4_in_charge_then_lands(standins):
+    """PX4's offboard-loss action set to Hold (COM_OBL_RC_ACT = 5): when the link returns the daemon lands."""
+    inst, (px4,) = standins(1)
+    px4.set_param("COM_OBL_RC_ACT", 5)
+
+    async def go():
+        async with Fleet(px4_config(1, inst)) as f:
+            await f.until(lambda: f.daemons[1].vehicle.state().connected, 15, "connected")
+            await f.takeoff()
+            await f.start()
+            await asyncio.sleep(1.0)
+            px4.drop_link(None)
+            await f.until_phase("FAILSAFE_LAND", 5)
+            assert not f.daemons[1].vehicle.state().connected
+            px4.restore_link()
+            await f.until(lambda: px4.mode == "AUTO_LAND" or not px4.armed, 10, "PX4 landing")
+    run(go())
+
+
+def test_offboard_refused_by_px4_keeps_the_daemon_in_hover(standins):
+    inst, (px4,) = standins(1)
+
+    async def go():
+        async with Fleet(px4_config(1, inst)) as f:
+            await f.until(lambda: f.daemons[1].vehicle.state().connected, 15, "connected")
+            await f.takeoff()
+            for _ in range(4):
+                px4.refuse_next(DO_SET_MODE)
+            f.cmd(wire.Command.START, epoch=start_epoch(f.cfg.T, 0.5, time.time()))
+            await f.until(lambda: f.daemons[1].sm.offboard_refusal is not None, 10, "refusal")
+            await f.until_phase("HOVER", 3)
+            assert "refused" in str(f.daemons[1].sm.offboard_refusal)
+            assert px4.mode != "OFFBOARD" and px4.armed
+    run(go())
+
+
+def test_a_daemon_killed_with_sigkill_is_caught_by_px4s_offboard_loss_failsafe(standins, tmp_path):
+    inst, (px4,) = standins(1)
+    swarm = Swarm(px4_config(1, inst), tmp_path / "swarm", keep_vehicles=True)
+    try:
+        swarm.start()
+
+        async def go():
+            F = wire.FlightMode
+            await swarm.wait_for(lambda v: len(v.states) == 1, 40)
+            await swarm.command(wire.Command.TAKEOFF, arg=0.5)
+            await swarm.wait_for(in_mode(F.HOLD), 30)
+            await swarm.command(wire.Command.START, epoch=start_epoch(swarm.cfg.T, 0.5, time.time()))
+            await swarm.wait_for(in_mode(F.FORMATION), 10)
+            await asyncio.sleep(1.0)
+        run(go())
+        assert px4.mode == "OFFBOARD"
+        swarm.agents[1].send_signal(signal.SIGKILL)
+        t_kill = time.monotonic()
+        assert px4.wait_for(lambda p: p.mode != "OFFBOARD", 5.0)
+        waited = time.monotonic() - t_kill
+        of_loss = px4.get_param("COM_OF_LOSS_T")
+        assert of_loss - 0.3 <= waited <= of_loss + 1.0
+        assert px4.armed  # PX4 holds the vehicle; it did not fall
+    finally:
+        swarm.close()
+
+
+
+
+def test_after_a_lost_link_px4_in_a_pilot_mode_is_left_alone(standins):
+    """With PX4's default offboard-loss action (Position mode) the returning link shows a pilot mode:
+    the daemon cannot tell PX4's failsafe from a pilot, so it stands down rather than fight."""
+    inst, (px4,) = standins(1)
+
+    async def go():
+        async with Fleet(px4_config(1, inst)) as f:
+            await f.until(lambda: f.daemons[1].vehicle.state().connected, 15, "connected")
+            await f.takeoff()
+            await f.start()
+            await asyncio.sleep(1.0)
+            px4.drop_link(None)
+            await f.until_phase("FAILSAFE_LAND", 5)
+            await asyncio.sleep(1.5)  # PX4's COM_OF_LOSS_T (1 s) passes: it leaves OFFBOARD by itself
+            px4.restore_link()
+            await f.until_phase("STANDDOWN", 10)
+            assert px4.mode == "POSCTL" and px4.armed
+    run(go())
