@@ -255,7 +255,8 @@ class VehicleConfig(Strict):
 
     driver: Literal["sim", "mavsdk"] = "sim"
     connection: str = Field("udpin://0.0.0.0:14540", description="MAVSDK connection; agents may override")
-    instance_ports: bool = Field(True, description="mavsdk: agent i listens on 14540 + (i - 1) unless overridden")
+    instance_ports: bool = Field(True, description="mavsdk: with udpin://HOST:PORT agent i listens on PORT + (i - 1), "
+                                                 "PX4 SITL's scheme (unless the agent overrides the connection)")
     takeoff_altitude: Positive = Field(1.2, description="m above home (the paper's 1.2 m)")
     setpoint_mode: Literal["velocity_acceleration", "velocity"] = "velocity_acceleration"
     yaw_deg: Finite = 0.0
@@ -269,8 +270,10 @@ class VehicleConfig(Strict):
 
 class MocapConfig(Strict):
     """Where the agent's own state comes from: ``zenoh`` (MOCAP poses from the
-    ground's mocap bridge), ``sim`` (the in-process sim vehicle) or ``vehicle``
-    (the autopilot's own local position estimate, e.g. PX4 SITL without mocap)."""
+    ground's mocap bridge), ``sim`` (the simulator: the in-process sim vehicle's
+    plant, or with ``vehicle.driver: mavsdk`` a simulated PX4's own estimate, so
+    that sim -> PX4 SITL / stand-in is the one line ``vehicle.driver``) or
+    ``vehicle`` (the autopilot's own local position estimate, e.g. SITL)."""
 
     driver: Literal["sim", "zenoh", "vehicle"] = "sim"
     frame: Literal["enu", "ned", "optitrack_yup"] = "enu"

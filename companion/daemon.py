@@ -186,11 +186,9 @@ class Daemon:
         if self.mocap is None:
             from .mocap.sources import SimMocap, VehicleMocap, ZenohMocap
 
-            if cfg.mocap.driver == "sim":
-                if not hasattr(self.vehicle, "measure"):
-                    raise VehicleError("mocap driver 'sim' needs the sim vehicle; use 'zenoh' or 'vehicle'")
+            if cfg.mocap.driver == "sim" and hasattr(self.vehicle, "measure"):
                 self.mocap = SimMocap(self.vehicle, clock=self.now)
-            elif cfg.mocap.driver == "vehicle":
+            elif cfg.mocap.driver in ("sim", "vehicle"):  # sim with a simulated PX4 (SITL, stand-in): its estimate
                 self.mocap = VehicleMocap(self.vehicle, agent.vehicle.origin, clock=self.now)
             else:
                 forward = getattr(self.vehicle, "forward_mocap", None)

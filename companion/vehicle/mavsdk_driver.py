@@ -91,12 +91,13 @@ Q_FLU_FRD = np.array([0.0, 1.0, 0.0, 0.0])  # body FRD->FLU (180 deg about x); b
 
 
 def instance_connection(url: str, agent_id: int, instance_ports: bool = True) -> str:
-    """PX4 SITL's port scheme: agent i (1-based) listens on 14540 + i - 1 when the
-    configured URL is ``udpin://HOST:14540``; any other URL is used as given."""
+    """PX4 SITL's port scheme: with ``instance_ports`` and a ``udpin://HOST:PORT`` URL,
+    agent i (1-based) listens on PORT + i - 1 (14540 + i - 1 for SITL's default);
+    any other URL (serial, udpout, tcp) is used as given."""
     m = re.fullmatch(r"udpin://([^:/]*):(\d+)", url.strip())
-    if not instance_ports or m is None or int(m.group(2)) != BASE_PORT:
+    if not instance_ports or m is None:
         return url
-    return f"udpin://{m.group(1)}:{BASE_PORT + agent_id - 1}"
+    return f"udpin://{m.group(1)}:{int(m.group(2)) + agent_id - 1}"
 
 
 def _normalise(q) -> np.ndarray:

@@ -206,3 +206,39 @@ def test_after_a_lost_link_px4_in_a_pilot_mode_is_left_alone(standins):
             await f.until_phase("STANDDOWN", 10)
             assert px4.mode == "POSCTL" and px4.armed
     run(go())
+
+
+def test_switching_from_the_sim_vehicle_to_px4_is_the_vehicle_driver_line(standins):
+    """The sim config flies PX4 stand-ins with vehicle.driver: mavsdk; the only other
+    change is the base port (a free one, so that tests never meet a real SITL)."""
+    sim_cfg = subset(make_config(), 2)
+    free = free_instances(2)
+    base = free[0]
+    assert free == [base, base + 1], "need two consecutive free instance ports"
+    px4 = []
+    from companion.scenario import build
+
+    p0 = build(sim_cfg).p0
+    for i, inst in enumerate(free):  # every stand-in shares one home: their local frames are the swarm frame
+        px4.append(PX4StandIn(inst, plant="ideal", local_port=0, params=FAST,
+                              start_ned=(p0[i][1], p0[i][0], 0.0)).start())
+    try:
+        cfg = sim_cfg.model_copy(update={"vehicle": sim_cfg.vehicle.model_copy(update={
+            "driver": "mavsdk", "connection": f"udpin://0.0.0.0:{14540 + base}"})})
+        diff = {k for k in sim_cfg.model_dump() if sim_cfg.model_dump()[k] != cfg.model_dump()[k]}
+        assert diff == {"vehicle"}
+
+        async def go():
+            async with Fleet(cfg) as f:
+                await f.until(lambda: all(d.vehicle.state().connected for d in f.daemons.values()), 15, "connected")
+                await f.takeoff()
+                await f.start()
+                df0 = f.formation_error()
+                await asyncio.sleep(5.0)
+                assert set(f.phases().values()) == {"FORMATION"}
+                assert f.formation_error() < 0.3 * df0
+                assert all(p.mode == "OFFBOARD" for p in px4)
+        run(go())
+    finally:
+        for p in px4:
+            p.stop()

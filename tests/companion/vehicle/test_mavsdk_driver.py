@@ -112,7 +112,7 @@ def test_instance_ports():
     assert instance_connection(url, 1) == "udpin://0.0.0.0:14540"
     assert instance_connection(url, 3) == "udpin://0.0.0.0:14542"
     assert instance_connection(url, 3, instance_ports=False) == url
-    assert instance_connection("udpin://0.0.0.0:14600", 3) == "udpin://0.0.0.0:14600"
+    assert instance_connection("udpin://0.0.0.0:14600", 3) == "udpin://0.0.0.0:14602"  # any base port
     assert instance_connection("serial:///dev/ttyAMA0:921600", 2) == "serial:///dev/ttyAMA0:921600"
 
 
