@@ -100,6 +100,11 @@ class Fleet:
         await asyncio.sleep(max(0.0, epoch - time.time()))
         return epoch
 
+    async def formation(self, lead: float = 0.5) -> float:
+        """Take off, hover, and start the formation: the common start of most tests."""
+        await self.takeoff()
+        return await self.start(lead)
+
     def formation_error(self) -> float:
         """Df of the true vehicle states against h at the current formation sample."""
         d0 = self.daemons[self.ids[0]]

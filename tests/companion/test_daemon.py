@@ -45,8 +45,7 @@ def test_measured_tau_matches_an_injected_delay():
         bus = MemoryBus()
         bus.set_link("agent2", "agent1", delay=0.1)
         async with Fleet(cfg, bus=bus) as f:
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             await asyncio.sleep(2.0)
             d1 = f.daemons[1]
             link = d1.neighbours.links[2]
@@ -67,8 +66,7 @@ def test_edge_drops_above_tau_max_and_comes_back():
         cfg = make_config()
         bus = MemoryBus()
         async with Fleet(cfg, bus=bus) as f:
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             await asyncio.sleep(0.5)
             d2 = f.daemons[2]  # in G2 agent 2 hears 1 and 3; in G1 and G3 it hears 1
 
@@ -90,8 +88,7 @@ def test_lost_neighbour_loses_its_edge_while_the_formation_goes_on():
         cfg = make_config()
         bus = MemoryBus()
         async with Fleet(cfg, bus=bus) as f:
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             await asyncio.sleep(0.5)
             for other in ("agent1", "agent2", "agent3", "ground"):
                 bus.set_link("agent4", other, drop=1.0)
@@ -153,8 +150,7 @@ def test_commands_from_anyone_but_the_ground_are_ignored():
 def test_mocap_loss_holds_then_lands():
     async def go():
         async with Fleet(make_config()) as f:
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             f.fault(1, "mocap_off")
             await f.until_phase("HOLD", 2, ids=[1])
             await f.until_phase("FAILSAFE_LAND", 3, ids=[1])
@@ -168,8 +164,7 @@ def test_mocap_back_within_the_timeout_returns_to_hover_not_formation():
     async def go():
         cfg = make_config(mocap_land_after=5.0)
         async with Fleet(cfg, ids=[1]) as f:
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             f.fault(1, "mocap_off")
             await f.until_phase("HOLD", 2)
             f.fault(1, "mocap_on")
@@ -180,8 +175,7 @@ def test_mocap_back_within_the_timeout_returns_to_hover_not_formation():
 def test_pilot_takeover_stands_down_and_sends_nothing():
     async def go():
         async with Fleet(make_config(), ids=[1]) as f:
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             v = f.daemons[1].vehicle
             f.fault(1, "pilot_takeover")
             await f.until_phase("STANDDOWN", 4)  # takeovers count from 2 s after our own mode command
@@ -195,8 +189,7 @@ def test_pilot_takeover_stands_down_and_sends_nothing():
 def test_vehicle_link_loss_leaves_the_autopilot_in_charge_then_lands_on_recovery():
     async def go():
         async with Fleet(make_config(), ids=[1]) as f:
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             v = f.daemons[1].vehicle
             f.fault(1, "link_loss")
             await f.until_phase("FAILSAFE_LAND", 2)
@@ -227,8 +220,7 @@ def test_geofence_breach_holds_then_lands():
         cfg = cfg.model_copy(update={"safety": cfg.safety.model_copy(update={
             "geofence": cfg.safety.geofence.model_copy(update={"min": [-0.9, -5.0, 0.0], "max": [5.0, 5.0, 3.0]})})})
         async with Fleet(cfg, ids=[1]) as f:  # agent 1 alone: its circle point reaches x = -1
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             await f.until_phase("HOLD", 10)
             await f.until_phase("FAILSAFE_LAND", 3)
     run(go())
@@ -237,8 +229,7 @@ def test_geofence_breach_holds_then_lands():
 def test_stalled_loop_still_gives_the_vehicle_a_safe_setpoint():
     async def go():
         async with Fleet(make_config(), ids=[1]) as f:
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             await asyncio.sleep(0.5)
             d = f.daemons[1]
             seen = []
@@ -256,8 +247,7 @@ def test_stalled_loop_still_gives_the_vehicle_a_safe_setpoint():
 def test_kill_cuts_the_motors_from_formation():
     async def go():
         async with Fleet(make_config(), ids=[1]) as f:
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             f.cmd(wire.Command.KILL)
             await f.until_phase("KILLED", 2)
             assert not f.daemons[1].vehicle.state().armed
@@ -287,8 +277,7 @@ def test_set_formation_blends_into_the_new_shape():
     async def go():
         cfg = make_config()
         async with Fleet(cfg) as f:
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             f.cmd(wire.Command.SET_FORMATION, epoch=time.time() + 0.2, payload="{type: polygon, radius: 1.5, rotation_rate: 0.5}")
             await asyncio.sleep(5.0)
             d1 = f.daemons[1]
@@ -335,8 +324,7 @@ def test_a_peer_clock_offset_is_measured_and_warned_about(caplog):
 def test_an_exception_in_a_tick_lands_and_the_loop_keeps_ticking():
     async def go():
         async with Fleet(make_config(), ids=[1]) as f:
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             d = f.daemons[1]
 
             def broken(*a, **k):

@@ -109,8 +109,7 @@ def test_a_pilot_switching_mode_on_px4_makes_the_daemon_stand_down(standins):
     async def go():
         async with Fleet(px4_config(1, inst)) as f:
             await f.until(lambda: f.daemons[1].vehicle.state().connected, 15, "connected")
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             await asyncio.sleep(1.0)
             assert px4.mode == "OFFBOARD"
             px4.pilot_mode_switch("POSCTL")
@@ -131,8 +130,7 @@ def test_a_lost_mavlink_link_leaves_px4_in_charge_then_lands(standins):
     async def go():
         async with Fleet(px4_config(1, inst)) as f:
             await f.until(lambda: f.daemons[1].vehicle.state().connected, 15, "connected")
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             await asyncio.sleep(1.0)
             px4.drop_link(None)
             await f.until_phase("FAILSAFE_LAND", 5)
@@ -196,8 +194,7 @@ def test_after_a_lost_link_px4_in_a_pilot_mode_is_left_alone(standins):
     async def go():
         async with Fleet(px4_config(1, inst)) as f:
             await f.until(lambda: f.daemons[1].vehicle.state().connected, 15, "connected")
-            await f.takeoff()
-            await f.start()
+            await f.formation()
             await asyncio.sleep(1.0)
             px4.drop_link(None)
             await f.until_phase("FAILSAFE_LAND", 5)
@@ -231,8 +228,7 @@ def test_switching_from_the_sim_vehicle_to_px4_is_the_vehicle_driver_line(standi
         async def go():
             async with Fleet(cfg) as f:
                 await f.until(lambda: all(d.vehicle.state().connected for d in f.daemons.values()), 15, "connected")
-                await f.takeoff()
-                await f.start()
+                await f.formation()
                 df0 = f.formation_error()
                 await asyncio.sleep(5.0)
                 assert set(f.phases().values()) == {"FORMATION"}

@@ -46,8 +46,7 @@ def test_measured_tau_matches_an_injected_delay_over_zenoh():
         try:
             f.daemons[1].transport.delay[2] = 0.1
             async with f:
-                await f.takeoff()
-                await f.start()
+                await f.formation()
                 await asyncio.sleep(2.0)
                 link = f.daemons[1].neighbours.links[2]
                 assert np.median(np.array(link.delays)[-20:]) == pytest.approx(0.1, abs=0.01)
@@ -66,8 +65,7 @@ def test_edge_drops_above_tau_max_and_comes_back_over_zenoh():
         router, f = await _fleet(make_config())
         try:
             async with f:
-                await f.takeoff()
-                await f.start()
+                await f.formation()
                 d2 = f.daemons[2]
 
                 def edge():
