@@ -154,6 +154,7 @@ class Daemon:
         self._signals = 0
         self._h_cache: dict[int, tuple] = {}
         self._takeover_ticks = 0
+        self._sep_armed: set[int] = set()
         self.sync = None
         self._last_ping = 0.0
         self._ping_period = 1.0
@@ -550,8 +551,11 @@ class Daemon:
         a_sp[:d] = u
         if d == 2:
             v_sp[2] = HEIGHT_P * (self.altitude - p3[2])
-        positions = self.neighbours.positions(now)
-        close = self.separation.check(p3[:d], {j: q[:d] for j, q in positions.items()})
+        positions = {j: q[:d] for j, q in self.neighbours.positions(now).items()}
+        for j, q in positions.items():  # a pair counts once it has been apart (simulated PX4s may share a spawn point)
+            if np.linalg.norm(q - p3[:d]) > self.cfg.safety.min_separation:
+                self._sep_armed.add(j)
+        close = [(j, dist) for j, dist in self.separation.check(p3[:d], positions) if j in self._sep_armed]
         if close:
             self._post(S.SeparationViolation(), ", ".join(f"agent {j} at {dist:.2f} m" for j, dist in close))
         info = {"h": {"p": hp[self.i], "v": hv[self.i], "a": ha[self.i]}, "eps": {"p": eps_i[0], "v": eps_i[1]},

@@ -360,3 +360,21 @@ def test_zenoh_mocap_poses_in_optitrack_frame_become_the_enu_state():
             np.testing.assert_allclose(heard[-1].position[:2], [0.5, 1.0])  # ENU x, y; axes = 2
             assert d.drops.get("id_mismatch") >= 10
     run(go())
+
+
+def test_vehicles_that_start_at_one_point_may_spread_but_not_close_in_again():
+    """Simulated PX4 instances can spawn at one point: separation counts once a pair has been apart."""
+    async def go():
+        cfg = make_config(min_separation=0.3)
+        vehicles = {i: sim_vehicle(cfg, 1) for i in (1, 2)}  # both at agent 1's home
+        async with Fleet(cfg, ids=[1, 2], vehicles=vehicles) as f:
+            await f.formation()
+            await asyncio.sleep(3.0)
+            assert set(f.phases().values()) == {"FORMATION"}
+            d1 = f.daemons[1]
+            assert 2 in d1._sep_armed  # they spread out to their circle points
+            f.fault(2, "pilot_takeover")  # agent 2 stops; put agent 1's formation point onto it
+            p2 = f.daemons[2].vehicle.state().position
+            d1.formation = type(d1.formation)(np.array([[p2[0], p2[1]], [0.0, 3.0], [3.0, 0.0], [0.0, -3.0]]))
+            await f.until(lambda: f.phases()[1] == "HOLD", 8, "separation hold")
+    run(go())
