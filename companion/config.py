@@ -69,7 +69,8 @@ class AgentVehicle(Strict):
 
     driver: Literal["sim", "mavsdk"] | None = None
     connection: str | None = Field(None, description="MAVLink connection for this agent, e.g. udpin://0.0.0.0:14541")
-    system_id: int | None = Field(None, ge=1, le=255, description="expected autopilot MAVLink system id")
+    system_id: int | None = Field(None, ge=1, le=255,
+                                  description="the autopilot's MAVLink system id (informational; not checked yet)")
     origin: list[Finite] | None = Field(
         None, description="ENU position (m) of this vehicle's local-frame origin in the swarm frame; "
                           "with mocap.driver: vehicle (e.g. PX4 SITL instances that each start at their own origin)")
@@ -78,7 +79,9 @@ class AgentVehicle(Strict):
 class AgentMocap(Strict):
     """Per-agent motion-capture settings."""
 
-    rigid_body: int | None = Field(None, ge=0, description="rigid-body id in the mocap system (default: the agent id)")
+    rigid_body: int | None = Field(None, ge=0, description="rigid-body id in the mocap system, for the ground's mocap "
+                                                          "bridge (default: the agent id); the daemon reads "
+                                                          "<prefix>/mocap/<agent id>")
 
 
 class AgentConfig(Strict):
@@ -276,8 +279,10 @@ class MocapConfig(Strict):
     ``vehicle`` (the autopilot's own local position estimate, e.g. SITL)."""
 
     driver: Literal["sim", "zenoh", "vehicle"] = "sim"
-    frame: Literal["enu", "ned", "optitrack_yup"] = "enu"
-    rate_hz: Positive = 20.0
+    frame: Literal["enu", "ned", "optitrack_yup"] = Field(
+        "enu", description="the frame the mocap bridge publishes in; each MOCAP message also names its frame, "
+                           "and the daemon converts by that")
+    rate_hz: Positive = Field(20.0, description="the mocap bridge's rate (informational)")
     velocity_source: Literal["estimator", "vehicle"] = "estimator"
 
 

@@ -212,6 +212,14 @@ class Daemon:
             self.transport.subscribe(keys.sim_fault(self.prefix, self.id), self._on_sim_fault)
         self.watchdog = Watchdog(self.vehicle, cfg.safety.watchdog_timeout)
         self.watchdog.start()
+        preflight = getattr(self.vehicle, "preflight", None)
+        if preflight is not None:  # report what matters on the autopilot (parameters are read, never written)
+            try:
+                for name, ok, detail in await preflight():
+                    (log.info if ok else log.warning)("preflight %s: %s", name, detail)
+                    self._event("preflight", f"{'ok' if ok else 'CHECK'} {name}: {detail}")
+            except Exception as exc:  # a failed check is reported, not fatal
+                log.warning("preflight check failed: %s", exc)
 
     def _agent_index(self) -> int:
         return next(m for m, a in enumerate(self.cfg.agents) if a.id == self.id)
@@ -416,6 +424,13 @@ class Daemon:
             self._fire(S.LinkLost(), "no link to the vehicle")
         elif self.sm.phase == S.Phase.BOOT:
             self._fire(S.VehicleConnected())
+            if vs.armed and vs.in_air:
+                # (re)started with the vehicle flying, e.g. systemd restarted us: take it over in a hold,
+                # from which the ground can land it or start the formation again
+                self.sm.phase = S.Phase.HOLD
+                self._event("transition", "CONNECTED -> HOLD: the vehicle is already in the air")
+                self._spawn(self._act(S.Transition(S.Phase.CONNECTED, S.Phase.HOLD, "in the air at start-up",
+                                                   [S.Action.HOLD])))
         elif self.sm.link_lost:
             self._fire(S.LinkRecovered(vs.mode.value))
         if vs.connected:

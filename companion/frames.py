@@ -7,9 +7,11 @@
   rotation about X. Calibrate the ground plane that way, or stream Z-up (then
   use ENU).
 
-Quaternions are (w, x, y, z), body-to-world. A world-frame change R turns
-q into q_R * q, where q_R is R as a quaternion (the body axes are left as
-the mocap defines them).
+Quaternions are (w, x, y, z), body-to-world, and the body axes follow the
+world's convention: FLU (forward, left, up) in ENU, FRD in NED, and in
+OptiTrack Y-up the rigid body's own Y-up axes (as Motive defines a body when
+it is created level, facing +X). ``quaternion_to_enu`` returns the FLU-to-ENU
+attitude in every case: a level vehicle with its nose east is (1, 0, 0, 0).
 """
 
 from __future__ import annotations
@@ -58,9 +60,23 @@ def quat_mul(a, b) -> np.ndarray:
     ])
 
 
+_Q_FLU_FRD = np.array([0.0, 1.0, 0.0, 0.0])  # 180 deg about x: FLU body axes expressed in FRD
+
+
+def quat_conj(q) -> np.ndarray:
+    w, x, y, z = q
+    return np.array([w, -x, -y, -z])
+
+
 def quaternion_to_enu(q, frame: str) -> np.ndarray:
+    """Body-to-world attitude in ``frame`` (with that frame's body convention) -> FLU-to-ENU."""
     rotation_to_enu(frame)
-    return quat_mul(_Q[frame], np.asarray(q, dtype=float))
+    q = np.asarray(q, dtype=float)
+    if frame == NED:  # world NED -> ENU, body FRD -> FLU
+        return quat_mul(quat_mul(_Q[NED], q), _Q_FLU_FRD)
+    if frame == OPTITRACK_YUP:  # world and body axes both Y-up
+        return quat_mul(quat_mul(_Q[OPTITRACK_YUP], q), quat_conj(_Q[OPTITRACK_YUP]))
+    return q.copy()
 
 
 def quat_to_matrix(q) -> np.ndarray:

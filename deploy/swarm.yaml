@@ -1,6 +1,6 @@
 # A lab deployment: four drones, a ground station at 192.168.1.100 running
 # the zenoh router (systemd/companion-router.service) and the mocap bridge
-# that publishes MOCAP poses on paper4/mocap/<id>. Start from this file and
+# that publishes MOCAP poses on lab4/mocap/<id>. Start from this file and
 # `companion config check` it before copying it to the drones.
 swarm: lab4
 T: 0.05

@@ -378,3 +378,18 @@ def test_vehicles_that_start_at_one_point_may_spread_but_not_close_in_again():
             d1.formation = type(d1.formation)(np.array([[p2[0], p2[1]], [0.0, 3.0], [3.0, 0.0], [0.0, -3.0]]))
             await f.until(lambda: f.phases()[1] == "HOLD", 8, "separation hold")
     run(go())
+
+
+def test_a_daemon_started_with_the_vehicle_in_the_air_holds_and_can_land_it():
+    async def go():
+        cfg = make_config()
+        v = sim_vehicle(cfg, 1)
+        p = v.home + np.array([0.0, 0.0, 1.0])
+        v.plant.reset(p[None], np.zeros((1, 3)))
+        v._armed, v._target = True, p  # flying, as after a daemon restart in flight
+        async with Fleet(cfg, ids=[1], vehicles={1: v}) as f:
+            await f.until_phase("HOLD", 3)
+            assert v.state().mode.value == "hold"
+            f.cmd(wire.Command.LAND)
+            await f.until(lambda: not v.state().in_air and not v.state().armed, 10, "landed")
+    run(go())
