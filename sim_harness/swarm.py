@@ -178,16 +178,25 @@ def in_mode(*modes):
         wire.FlightMode(s.mode).name in names for s, _ in view.states.values())
 
 
-async def mission(swarm: Swarm, duration: float, *, lead: float = 2.0, timeout: float = 60.0) -> dict:
-    """Takeoff, hover, start, formation for ``duration`` s, land; returns timings."""
+async def to_formation(swarm: Swarm, *, lead: float = 2.0, timeout: float = 60.0,
+                       altitude: float | None = None) -> float:
+    """As an operator would: wait for every agent, take off, wait for the hover,
+    start with a common epoch, wait for FORMATION; returns the epoch."""
     F = wire.FlightMode
-    t0 = time.time()
     await swarm.wait_for(lambda v: len(v.states) == v.cfg.n, timeout)
-    await swarm.command(wire.Command.TAKEOFF, arg=swarm.cfg.vehicle.takeoff_altitude)
+    await swarm.command(wire.Command.TAKEOFF, arg=altitude or swarm.cfg.vehicle.takeoff_altitude)
     await swarm.wait_for(in_mode(F.HOLD), timeout)
     epoch = start_epoch(swarm.cfg.T, lead, time.time())
     await swarm.command(wire.Command.START, epoch=epoch)
     await swarm.wait_for(in_mode(F.FORMATION), timeout)
+    return epoch
+
+
+async def mission(swarm: Swarm, duration: float, *, lead: float = 2.0, timeout: float = 60.0) -> dict:
+    """Takeoff, hover, start, formation for ``duration`` s, land; returns timings."""
+    F = wire.FlightMode
+    t0 = time.time()
+    epoch = await to_formation(swarm, lead=lead, timeout=timeout)
     await asyncio.sleep(max(0.0, epoch + duration - time.time()))
     await swarm.command(wire.Command.LAND)
     await swarm.wait_for(in_mode(F.LANDED, F.IDLE), timeout)

@@ -1,7 +1,6 @@
 """Real daemon processes on real zenoh (a router process on loopback), driven like an operator would."""
 
 import asyncio
-import json
 import signal
 import socket
 import time
@@ -10,10 +9,9 @@ import numpy as np
 import pytest
 
 from companion import keys, wire
-from companion.ctl import start_epoch
 from companion.record import read_record
 from companion.transport.zenoh_transport import ZenohTransport
-from sim_harness.swarm import Swarm, in_mode, mission, subset
+from sim_harness.swarm import Swarm, mission, subset, to_formation
 from tests.companion.daemon_harness import make_config
 
 F = wire.FlightMode
@@ -111,11 +109,7 @@ def test_sigterm_in_formation_lands_then_exits_0_and_tells_systemd(swarm_of, tmp
     s.start()
 
     async def go():
-        await s.wait_for(lambda v: len(v.states) == 1, 30)
-        await s.command(wire.Command.TAKEOFF, arg=0.5)
-        await s.wait_for(in_mode(F.HOLD), 20)
-        await s.command(wire.Command.START, epoch=start_epoch(s.cfg.T, 1.0, time.time()))
-        await s.wait_for(in_mode(F.FORMATION), 10)
+        await to_formation(s, lead=1.0)
         await asyncio.sleep(1.5)
     run(go())
     s.signal_all(signal.SIGTERM)
@@ -132,11 +126,7 @@ def test_mocap_stopping_in_a_running_daemon_holds_then_lands(swarm_of):
     s.start()
 
     async def go():
-        await s.wait_for(lambda v: len(v.states) == 1, 30)
-        await s.command(wire.Command.TAKEOFF, arg=0.5)
-        await s.wait_for(in_mode(F.HOLD), 20)
-        await s.command(wire.Command.START, epoch=start_epoch(s.cfg.T, 0.5, time.time()))
-        await s.wait_for(in_mode(F.FORMATION), 10)
+        await to_formation(s, lead=0.5)
         tr = ZenohTransport(s.load().transport)
         async with tr:
             await asyncio.sleep(0.5)

@@ -17,7 +17,7 @@ import pytest
 from companion import frames, wire
 from companion.ctl import start_epoch
 from sim_harness.px4_standin import PX4StandIn
-from sim_harness.swarm import Swarm, in_mode, subset
+from sim_harness.swarm import Swarm, subset, to_formation
 from tests.companion.daemon_harness import Fleet, make_config
 
 FAST = {"LNDMC_TRIG_TIME": 0.3, "COM_DISARM_LAND": 0.5}
@@ -164,12 +164,7 @@ def test_a_daemon_killed_with_sigkill_is_caught_by_px4s_offboard_loss_failsafe(s
         swarm.start()
 
         async def go():
-            F = wire.FlightMode
-            await swarm.wait_for(lambda v: len(v.states) == 1, 40)
-            await swarm.command(wire.Command.TAKEOFF, arg=0.5)
-            await swarm.wait_for(in_mode(F.HOLD), 30)
-            await swarm.command(wire.Command.START, epoch=start_epoch(swarm.cfg.T, 0.5, time.time()))
-            await swarm.wait_for(in_mode(F.FORMATION), 10)
+            await to_formation(swarm, lead=0.5)
             await asyncio.sleep(1.0)
         run(go())
         assert px4.mode == "OFFBOARD"
