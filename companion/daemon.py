@@ -336,10 +336,14 @@ class Daemon:
         if tr is None:
             log.debug("event %s ignored in %s", type(event).__name__, self.sm.phase.name)
             return
-        self._event("transition", f"{tr.source.name} -> {tr.target.name}: {tr.reason}"
-                    + (f" ({detail})" if detail else ""))
         if isinstance(event, S.CmdStart):
             self.k0 = self.clock.k_of(event.epoch)
+        self._apply(tr, detail)
+
+    def _apply(self, tr, detail: str = "") -> None:
+        """Record a transition and carry out its actions on the vehicle."""
+        self._event("transition", f"{tr.source.name} -> {tr.target.name}: {tr.reason}"
+                    + (f" ({detail})" if detail else ""))
         self._spawn(self._act(tr))
 
     def _spawn(self, coro) -> None:
@@ -428,9 +432,8 @@ class Daemon:
                 # (re)started with the vehicle flying, e.g. systemd restarted us: take it over in a hold,
                 # from which the ground can land it or start the formation again
                 self.sm.phase = S.Phase.HOLD
-                self._event("transition", "CONNECTED -> HOLD: the vehicle is already in the air")
-                self._spawn(self._act(S.Transition(S.Phase.CONNECTED, S.Phase.HOLD, "in the air at start-up",
-                                                   [S.Action.HOLD])))
+                self._apply(S.Transition(S.Phase.CONNECTED, S.Phase.HOLD, "the vehicle is already in the air",
+                                         [S.Action.HOLD]))
         elif self.sm.link_lost:
             self._fire(S.LinkRecovered(vs.mode.value))
         if vs.connected:
@@ -463,8 +466,7 @@ class Daemon:
             self._fire(ev, detail)
         tr = self.sm.tick(now)  # timers inside the state machine (hold_before_land)
         if tr is not None:
-            self._event("transition", f"{tr.source.name} -> {tr.target.name}: {tr.reason}")
-            self._spawn(self._act(tr))
+            self._apply(tr)
         if self.watchdog is not None and self.watchdog.fired:
             self.watchdog.fired = 0
             self._fire(S.LoopStalled(), "the watchdog had to send a safe setpoint")
