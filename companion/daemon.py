@@ -44,6 +44,7 @@ from .core.protocol import agent_input
 from .estimator import VelocityEstimator
 from .neighbours import NeighbourTable
 from .safety import Geofence, MocapStatus, MocapWatch, SeparationMonitor, clamp_setpoint
+from .safety import Watchdog as StallTimer
 from .scenario import build, build_formation
 from .vehicle.base import AutopilotMode, Vehicle, VehicleError
 
@@ -80,32 +81,36 @@ class LoopStats:
 
 
 class Watchdog(threading.Thread):
-    """Sends the vehicle a safe setpoint from its own thread if the loop stops ticking."""
+    """Sends the vehicle a safe setpoint from its own thread if the loop stops ticking.
+
+    The timing is safety.Watchdog's; this thread only polls it and, while the
+    daemon streams, re-sends a zero-velocity setpoint every ``timeout`` of a stall."""
 
     def __init__(self, vehicle: Vehicle, timeout: float, clock=time.monotonic):
         super().__init__(name="companion-watchdog", daemon=True)
         self.vehicle, self.timeout, self.clock = vehicle, timeout, clock
-        self.beat = clock()
+        self.timer = StallTimer(timeout, start=clock())
         self.armed = False  # only while the daemon streams setpoints
         self.fired = 0
         self._stop = threading.Event()
 
     def kick(self, streaming: bool) -> None:
-        self.beat = self.clock()
+        self.timer.kick(self.clock())
         self.armed = streaming
 
     def run(self) -> None:
         while not self._stop.wait(self.timeout / 2):
-            if self.armed and self.clock() - self.beat > self.timeout:
+            now = self.clock()
+            if self.armed and self.timer.expired(now):
+                stalled = self.timer.age(now)
                 try:
                     self.vehicle.safe_setpoint_threadsafe()
                 except Exception:  # pragma: no cover - last line of defence
                     log.exception("watchdog could not send the safe setpoint")
-                if self.fired == 0 or self.clock() - self.beat > 10 * self.timeout:
-                    log.error("control loop stalled for %.0f ms: zero-velocity setpoint sent",
-                              (self.clock() - self.beat) * 1e3)
+                if self.fired == 0:
+                    log.error("control loop stalled for %.0f ms: zero-velocity setpoint sent", stalled * 1e3)
                 self.fired += 1
-                self.beat = self.clock()  # re-send every timeout while stalled
+                self.timer.kick(now)  # re-send every timeout while stalled
 
     def stop(self) -> None:
         self._stop.set()
