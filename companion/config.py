@@ -238,7 +238,12 @@ class SafetyConfig(Strict):
     neighbour_timeout: Positive = Field(0.5, description="no state from a neighbour: drop its edge (s)")
     hold_before_land: Positive = Field(3.0, description="geofence breach: hold this long, then land (s)")
     watchdog_timeout: Positive = Field(0.2, description="loop stalled this long: safe setpoint (s)")
-    clock_offset_warn: Positive = Field(0.01, description="warn when a peer's clock is off by more (s)")
+    clock_offset_warn: Positive = Field(0.01, description="warn when a peer's clock is off by more (s), beyond "
+                                                          "the sample's own uncertainty (half its round trip)")
+    clock_max_round_trip: Positive = Field(
+        0.05, description="clock-offset samples whose round trip is longer are rejected, never used (s): they bound "
+                          "the offset only to +- half of it, and long round trips come from queueing, when the two "
+                          "legs are most asymmetric")
 
 
 class TransportConfig(Strict):

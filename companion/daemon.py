@@ -210,7 +210,8 @@ class Daemon:
         from .timesync import ClockSync
 
         self.sync = ClockSync(self.transport, self.prefix, self.id, clock=self.now,
-                              warn_offset=cfg.safety.clock_offset_warn)
+                              warn_offset=cfg.safety.clock_offset_warn,
+                              max_round_trip=cfg.safety.clock_max_round_trip)
         self.sync.serve()
         self._spawn(self.sync.run([a.id for a in cfg.agents if a.id != self.id], period=2.0))
         if hasattr(self.vehicle, "pilot_takeover"):  # the sim vehicle: accept simulated faults

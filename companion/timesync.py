@@ -8,15 +8,27 @@ TIMESYNC_RESPONSE carrying the server's receive time ``t1`` and send time
     offset = ((t1 - t0) + (t2 - t3)) / 2      (server clock - client clock)
     delay  = (t3 - t0) - (t2 - t1)            (round trip, without server time)
 
-(:meth:`companion.wire.TimeSyncResponse.offset_and_delay`). The estimate kept
-per peer is the sample with the lowest delay among the last ``window`` (8):
-queueing delays only ever add, and asymmetric ones bias the offset by half the
-asymmetry, so the fastest exchange is the most trustworthy.
+(:meth:`companion.wire.TimeSyncResponse.offset_and_delay`). Whatever the
+clocks, the true offset lies within ``offset +- delay / 2``: all of the round
+trip may have been spent on one leg. Under load that is large: a daemon that
+shared one machine's clock with its peer measured -397.6 ms with an 870.6 ms
+round trip (the reply had queued for most of it). Hence:
 
-A warning (logger ``companion.timesync``) is logged when a peer's estimated
-|offset| exceeds ``warn_offset`` seconds, once per peer until it comes back
-within the bound (then an info line). Malformed, mismatched or late replies are
-counted in ``stats`` and ignored; nothing here raises on bad input.
+* a sample whose round trip exceeds ``max_round_trip`` (``safety.
+  clock_max_round_trip``, 50 ms) is rejected, counted in ``stats["rejected"]``
+  and never used: it can only bound the offset to +-25 ms or worse, too coarse
+  to judge a 10 ms bound, and on a LAN such round trips come from queueing,
+  which is when the legs are most asymmetric;
+* of the accepted samples the one with the lowest delay among the last
+  ``window`` (8) is the estimate: queueing delays only ever add, so the fastest
+  exchange is the most trustworthy;
+* a warning (logger ``companion.timesync``) is logged only when the offset is
+  outside the estimate's own uncertainty, ``|offset| > warn_offset + delay / 2``
+  (an offset that a one-sided delay could explain is no evidence of skew), once
+  per peer until it comes back (then an info line).
+
+Malformed, mismatched or late replies are counted in ``stats`` and ignored;
+nothing here raises on bad input.
 """
 
 from __future__ import annotations
@@ -49,28 +61,34 @@ class ClockSync:
     ``transport``, ``prefix`` and ``agent_id`` may be given here or to
     :meth:`serve` (which then sets them for :meth:`poll` too). ``clock`` is the
     swarm clock (``time.time``; inject a shifted one in tests). ``warn_offset``
-    is the |offset| bound in seconds (``safety.clock_offset_warn``).
+    is the |offset| bound in seconds (``safety.clock_offset_warn``);
+    ``max_round_trip`` the longest round trip (s) a sample may have to be used
+    (``safety.clock_max_round_trip``).
     """
 
     def __init__(self, transport: Transport | None = None, prefix: str | None = None,
                  agent_id: int | None = None, *, clock: Callable[[], float] = time.time,
-                 warn_offset: float = 0.01, timeout: float = 0.5, window: int = 8,
-                 logger: logging.Logger | None = None) -> None:
+                 warn_offset: float = 0.01, max_round_trip: float = 0.05, timeout: float = 0.5,
+                 window: int = 8, logger: logging.Logger | None = None) -> None:
         if window < 1:
             raise ValueError("window must be >= 1")
+        if not max_round_trip > 0:
+            raise ValueError("max_round_trip must be > 0")
         self.transport = transport
         self.prefix = prefix
         self.agent_id = agent_id
         self.clock = clock
         self.warn_offset = float(warn_offset)
+        self.max_round_trip = float(max_round_trip)
         self.timeout = float(timeout)
         self.window = int(window)
         self.log = logger or _log
         self._seq = wire.SeqCounter()
         self._samples: dict[int, deque[Sample]] = {}
         self._warned: set[int] = set()
+        self._rejected_run: dict[int, int] = {}  # consecutive rejected samples per peer
         self.stats: dict[str, int] = {"polls": 0, "replies": 0, "no_reply": 0, "malformed": 0,
-                                      "errors": 0, "served": 0, "bad_requests": 0}
+                                      "rejected": 0, "errors": 0, "served": 0, "bad_requests": 0}
 
     # ------------------------------------------------------------ server
 
@@ -118,7 +136,8 @@ class ClockSync:
 
     async def poll(self, peer_id: int) -> tuple[float, float] | None:
         """One exchange with ``peer_id``: returns ``(offset_s, delay_s)`` of this
-        sample, or None when no valid reply came back (counted in ``stats``)."""
+        sample, or None when no valid reply came back or its round trip was
+        above ``max_round_trip`` (counted in ``stats``; such a sample is not used)."""
         t, prefix, me = self._need()
         self.stats["polls"] += 1
         t0 = self.clock()
@@ -146,8 +165,27 @@ class ClockSync:
                 self.stats["no_reply"] += 1
             return None
         self.stats["replies"] += 1
+        if best.delay > self.max_round_trip:
+            self._reject(peer_id, best)
+            return None
+        self._rejected_run.pop(peer_id, None)
         self._record(peer_id, best)
         return best.offset, best.delay
+
+    def _reject(self, peer: int, s: Sample) -> None:
+        """A sample too slow to bound the offset usefully: counted, never used."""
+        self.stats["rejected"] += 1
+        run = self._rejected_run[peer] = self._rejected_run.get(peer, 0) + 1
+        self.log.debug("time sample from agent %s rejected: round trip %.2f ms > %.1f ms (offset %+.1f ms)",
+                       peer, s.delay * 1e3, self.max_round_trip * 1e3, s.offset * 1e3)
+        if run == self.window:  # once per streak: the estimate is getting old, say why
+            self.log.info("clock of agent %s not measured: the last %d round trips were all above %.1f ms",
+                          peer, run, self.max_round_trip * 1e3)
+
+    @staticmethod
+    def uncertainty(s: Sample) -> float:
+        """Half the round trip: how far a one-sided delay can move the measured offset (s)."""
+        return s.delay / 2
 
     def _check(self, peer: int, me: int, t0: float, t3: float, key: str, data: bytes) -> Sample | None:
         try:
@@ -175,7 +213,7 @@ class ClockSync:
             q = self._samples[peer] = deque(maxlen=self.window)
         q.append(s)
         est = min(q, key=lambda x: x.delay)
-        if abs(est.offset) > self.warn_offset:
+        if abs(est.offset) > self.warn_offset + self.uncertainty(est):  # not explained by the round trip
             if peer not in self._warned:
                 self._warned.add(peer)
                 self.log.warning("clock of agent %s is off by %+.1f ms (bound %.1f ms, round trip %.2f ms)",

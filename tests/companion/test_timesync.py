@@ -258,3 +258,108 @@ def test_run_polls_every_peer_until_cancelled():
 def test_poll_without_transport_is_a_programming_error():
     with pytest.raises(RuntimeError, match="transport"):
         run(ClockSync().poll(1))
+
+
+# ------------------------------------------------------------------ under load (issue 12)
+
+
+def slow_replies(server: ClockSync, seconds: float):
+    """The server's handler, answering ``seconds`` late: its t2 is taken, then the reply
+    queues (as on a loaded host), so the round trip is long and all on the reply leg."""
+    def handler(key, payload):
+        reply = server._answer(key, payload)
+        time.sleep(seconds)
+        return reply
+    return handler
+
+
+def test_a_shared_clock_under_load_is_never_warned_about(caplog):
+    """Both ends on this machine's one clock; replies queue for 0.8 s. Each sample then says
+    the peer is ~400 ms behind with an ~800 ms round trip: the false warning seen in SITL
+    ('off by -397.6 ms ... round trip 870.60 ms'). Such samples are rejected, never used."""
+    caplog.set_level(logging.DEBUG, logger="companion.timesync")
+
+    async def main():
+        a, b = await zenoh_pair()
+        try:
+            server = ClockSync(agent_id=1)
+            a.declare_queryable(keys.time(P, 1), slow_replies(server, 0.8))
+            client = ClockSync(b, P, 2, warn_offset=0.01, timeout=3.0)
+            deadline = time.monotonic() + 10
+            while client.stats["rejected"] < 3 and time.monotonic() < deadline:
+                assert await client.poll(1) is None  # rejected: not a usable sample
+            assert client.stats["rejected"] >= 3, client.stats
+            assert 1 not in client.offsets()
+            slow = [r.getMessage() for r in caplog.records if "rejected" in r.getMessage()]
+            assert slow and "round trip 8" in slow[0]  # the sample really was ~800 ms and one-sided
+            assert warnings_for(caplog, 1) == []
+        finally:
+            await a.close()
+            await b.close()
+
+    run(main())
+
+
+def test_an_offset_within_the_samples_own_uncertainty_is_not_skew(caplog):
+    """A 40 ms reply-leg delay (below the 50 ms round-trip bound) makes a shared clock look
+    20 ms behind: more than the 10 ms bound, but within 10 ms + delay / 2. No warning."""
+    caplog.set_level(logging.INFO, logger="companion.timesync")
+
+    async def main():
+        bus = MemoryBus()
+        a, b = bus.transport("a"), bus.transport("b")
+        await a.start()
+        await b.start()
+        bus.set_link("a", "b", delay=0.04)  # server -> client only
+        ClockSync().serve(a, P, 1)
+        client = ClockSync(b, P, 2, warn_offset=0.01)
+        for _ in range(4):
+            offset, delay = await client.poll(1)
+            assert offset == pytest.approx(-0.02, abs=0.004) and delay == pytest.approx(0.04, abs=0.008)
+        assert client.stats["rejected"] == 0
+        assert warnings_for(caplog, 1) == []
+
+    run(main())
+
+
+def test_a_skewed_clock_still_warns_under_the_same_load(caplog):
+    caplog.set_level(logging.INFO, logger="companion.timesync")
+
+    async def main():
+        bus = MemoryBus()
+        a, b = bus.transport("a"), bus.transport("b")
+        await a.start()
+        await b.start()
+        bus.set_link("a", "b", delay=0.04)
+        ClockSync(clock=lambda: time.time() + 0.3).serve(a, P, 1)
+        client = ClockSync(b, P, 2, warn_offset=0.01)
+        for _ in range(3):
+            await client.poll(1)
+        w = warnings_for(caplog, 1)
+        assert len(w) == 1 and logged_offset_ms(w[0]) == pytest.approx(280, abs=6)  # 300 - 40 / 2
+
+    run(main())
+
+
+def test_rejected_samples_never_displace_the_estimate():
+    async def main():
+        bus = MemoryBus()
+        a, b = bus.transport("a"), bus.transport("b")
+        await a.start()
+        await b.start()
+        ClockSync().serve(a, P, 1)
+        client = ClockSync(b, P, 2, window=2, max_round_trip=0.05)
+        await client.poll(1)
+        fast = client.offsets()[1][:2]
+        bus.set_link("a", "b", delay=0.08)  # 80 ms round trips: every one rejected
+        for _ in range(4):  # more than the window: they would have pushed the fast sample out
+            assert await client.poll(1) is None
+        assert client.stats["rejected"] == 4 and client.stats["replies"] == 5
+        assert client.offsets()[1][:2] == fast
+
+    run(main())
+
+
+def test_max_round_trip_must_be_positive():
+    with pytest.raises(ValueError, match="max_round_trip"):
+        ClockSync(max_round_trip=0.0)
