@@ -45,7 +45,7 @@ async def fly(swarm: Swarm, duration: float) -> dict:
     F = wire.FlightMode
     await swarm.wait_for(lambda v: len(v.states) == v.cfg.n, 30)
     await swarm.command(wire.Command.TAKEOFF, arg=swarm.cfg.vehicle.takeoff_altitude)
-    await swarm.wait_for(in_mode(F.HOLD), 30)
+    await swarm.wait_for(in_mode(F.HOVER), 30)
     epoch = start_epoch(swarm.cfg.T, 2.0, time.time())
     await swarm.command(wire.Command.START, epoch=epoch)
     await asyncio.sleep(epoch + 1.0 - time.time())

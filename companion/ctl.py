@@ -23,6 +23,23 @@ from .scenario import build
 
 GROUND = 0
 
+_F = wire.FlightMode
+#: what ``status`` and ``monitor`` print for each wire mode: a hover and a failsafe hold, a landing, a failsafe
+#: landing and a stand-down are different things to an operator
+MODE_LABELS: dict[wire.FlightMode, str] = {
+    _F.UNKNOWN: "unknown", _F.IDLE: "idle", _F.TAKING_OFF: "taking off", _F.HOVER: "hover",
+    _F.FORMATION: "formation", _F.LANDING: "landing", _F.LANDED: "landed", _F.HOLD: "hold (failsafe)",
+    _F.FAILSAFE_LAND: "failsafe land", _F.STANDDOWN: "standdown", _F.FAILSAFE: "failsafe", _F.KILLED: "killed",
+}
+FAILSAFE_MODES = frozenset({_F.HOLD, _F.FAILSAFE_LAND, _F.STANDDOWN, _F.FAILSAFE, _F.KILLED})
+
+
+def mode_label(mode: int, markup: bool = False) -> str:
+    """The operator's name of a wire mode; with ``markup``, failsafes in red (rich markup)."""
+    m = wire.FlightMode(mode)
+    label = MODE_LABELS[m]
+    return f"[bold red]{label}[/bold red]" if markup and m in FAILSAFE_MODES else label
+
 
 def _transport(cfg: SwarmConfig, connect: list[str] | None):
     from .transport.zenoh_transport import ZenohTransport
@@ -119,7 +136,8 @@ class SwarmView:
                                  + ("" if e.active else "*") for e in h.edges)
                 flags = str(h.flags.name or "") if h.flags else ""
             pos = ", ".join(f"{x:+.2f}" for x in s.position[: self.cfg.axes])
-            t.add_row(str(a.id), wire.FlightMode(s.mode).name, str(s.k), f"{(now - recv) * 1e3:.0f}", pos, edges, flags)
+            t.add_row(str(a.id), mode_label(s.mode, markup=True), str(s.k), f"{(now - recv) * 1e3:.0f}", pos, edges,
+                      flags)
         df = self.formation_error()
         t.caption = f"Df = {df:.3f}" if df is not None else "Df: needs every agent in FORMATION and a START seen"
         return t

@@ -307,13 +307,13 @@ _FLIGHT_MODE: Final[dict[Phase, FlightMode]] = {
     P.CONNECTED: FlightMode.IDLE,
     P.ARMED: FlightMode.IDLE,  # still on the ground
     P.TAKEOFF: FlightMode.TAKING_OFF,
-    P.HOVER: FlightMode.HOLD,
+    P.HOVER: FlightMode.HOVER,
     P.FORMATION: FlightMode.FORMATION,
     P.LANDING: FlightMode.LANDING,
     P.LANDED: FlightMode.LANDED,
-    P.HOLD: FlightMode.FAILSAFE,
-    P.FAILSAFE_LAND: FlightMode.FAILSAFE,
-    P.STANDDOWN: FlightMode.FAILSAFE,
+    P.HOLD: FlightMode.HOLD,
+    P.FAILSAFE_LAND: FlightMode.FAILSAFE_LAND,
+    P.STANDDOWN: FlightMode.STANDDOWN,
     P.KILLED: FlightMode.KILLED,
 }
 

@@ -152,17 +152,26 @@ class Kind(IntEnum):
 
 
 class FlightMode(IntEnum):
-    """Flight mode as carried on the wire (STATE and HEALTH ``mode``)."""
+    """Flight mode as carried on the wire (STATE and HEALTH ``mode``).
+
+    One value per flight phase, so that the ground tells a hover from a failsafe
+    hold and a failsafe landing from a stand-down. 9..11 were added within
+    version 1 (one byte, existing values unchanged); before them HOVER was sent
+    as HOLD and the three failsafe phases as FAILSAFE.
+    """
 
     UNKNOWN = 0
     IDLE = 1  # on the ground, disarmed
     TAKING_OFF = 2
-    HOLD = 3  # hovering at a fixed set point
+    HOLD = 3  # failsafe hold: the autopilot holds in place
     FORMATION = 4  # formation controller active
-    LANDING = 5
+    LANDING = 5  # commanded landing
     LANDED = 6
-    FAILSAFE = 7
+    FAILSAFE = 7  # a failsafe without a value of its own (no phase sends it now)
     KILLED = 8
+    HOVER = 9  # streaming a position hold: after takeoff, before the formation starts
+    FAILSAFE_LAND = 10  # landing because of a failsafe
+    STANDDOWN = 11  # a pilot or PX4 took over: the daemon commands nothing
 
 
 class HealthFlag(IntFlag):

@@ -185,7 +185,7 @@ async def to_formation(swarm: Swarm, *, lead: float = 2.0, timeout: float = 60.0
     F = wire.FlightMode
     await swarm.wait_for(lambda v: len(v.states) == v.cfg.n, timeout)
     await swarm.command(wire.Command.TAKEOFF, arg=altitude or swarm.cfg.vehicle.takeoff_altitude)
-    await swarm.wait_for(in_mode(F.HOLD), timeout)
+    await swarm.wait_for(in_mode(F.HOVER), timeout)
     epoch = start_epoch(swarm.cfg.T, lead, time.time())
     await swarm.command(wire.Command.START, epoch=epoch)
     await swarm.wait_for(in_mode(F.FORMATION), timeout)

@@ -178,7 +178,7 @@ def test_ctl_status_and_monitor_show_the_running_swarm(swarm_of):
     r = subprocess.run(base + ["status", "--config", str(s.config_path), "--wait", "2"], capture_output=True,
                        text=True, timeout=60, env={**s.env, "COLUMNS": "160"})
     assert r.returncode == 0, r.stderr
-    assert "2/2 agents heard" in r.stdout and "IDLE" in r.stdout
+    assert "2/2 agents heard" in r.stdout and "idle" in r.stdout
     r = subprocess.run(base + ["monitor", "--config", str(s.config_path), "--duration", "1.5"], capture_output=True,
                        text=True, timeout=60, env={**s.env, "COLUMNS": "160"})
     assert r.returncode == 0, r.stderr

@@ -178,7 +178,10 @@ def test_every_phase_has_a_wire_mode_and_a_command():
         assert isinstance(phase.flight_mode, FlightMode)
         assert isinstance(phase.command, Output) and phase.output is phase.command
     assert P.FORMATION.flight_mode is FlightMode.FORMATION and P.KILLED.flight_mode is FlightMode.KILLED
-    assert P.HOLD.flight_mode is FlightMode.FAILSAFE and P.STANDDOWN.flight_mode is FlightMode.FAILSAFE
+    assert P.HOLD.flight_mode is FlightMode.HOLD and P.STANDDOWN.flight_mode is FlightMode.STANDDOWN
+    assert P.HOVER.flight_mode is FlightMode.HOVER and P.FAILSAFE_LAND.flight_mode is FlightMode.FAILSAFE_LAND
+    airborne = [p for p in Phase if p.is_airborne]  # each one its own wire value: the ground tells them apart
+    assert len({p.flight_mode for p in airborne}) == len(airborne)
     assert P.CONNECTED.flight_mode is FlightMode.IDLE and P.TAKEOFF.flight_mode is FlightMode.TAKING_OFF
     assert [p for p in Phase if p.is_airborne] == [P.TAKEOFF, P.HOVER, P.FORMATION, P.LANDING, P.HOLD,
                                                    P.FAILSAFE_LAND, P.STANDDOWN]

@@ -771,3 +771,51 @@ def test_generated_valid_messages_round_trip(msg):
     data = msg.encode()
     assert decode(msg.KIND, data, expected_id=msg.sender) == msg
     assert decode(ANY, data).encode() == data
+
+
+# --------------------------------------------------------------------------
+# docs/wire_format.md against the code
+# --------------------------------------------------------------------------
+
+
+def _doc_table(after: str) -> list[list[str]]:
+    """Rows of the first markdown table after the line starting with ``after``."""
+    from pathlib import Path
+
+    lines = (Path(__file__).resolve().parents[2] / "docs" / "wire_format.md").read_text().splitlines()
+    start = next(n for n, line in enumerate(lines) if line.startswith(after))
+    rows, seen = [], False
+    for line in lines[start + 1:]:
+        if line.startswith("|"):
+            seen = True
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            if not set(cells[0]) <= set("-: "):
+                rows.append(cells)
+        elif seen:
+            break
+    return rows[1:]  # without the header row
+
+
+def test_the_documented_flight_modes_are_the_codes_with_their_phases_and_labels():
+    from companion.ctl import MODE_LABELS
+    from companion.statemachine import Phase
+
+    rows = _doc_table("`FlightMode` (u8)")
+    assert [(int(r[0]), r[1]) for r in rows] == [(int(m), m.name) for m in FlightMode]
+    for value, _name, phases, label in rows:
+        mode = FlightMode(int(value))
+        sent_by = {p.name for p in Phase if p.flight_mode is mode}
+        documented = {w.strip(",") for w in phases.split(" (")[0].split() if w.strip(",").isupper()}
+        assert documented == sent_by, (mode, phases)
+        assert label == MODE_LABELS[mode]
+
+
+def test_each_airborne_phase_has_its_own_wire_mode():
+    from companion.statemachine import Phase
+
+    airborne = [p for p in Phase if p.is_airborne]
+    assert len({p.flight_mode for p in airborne}) == len(airborne)
+    assert Phase.HOVER.flight_mode is FlightMode.HOVER and Phase.HOLD.flight_mode is FlightMode.HOLD
+    for mode in (FlightMode.HOVER, FlightMode.FAILSAFE_LAND, FlightMode.STANDDOWN):  # one byte, round trip
+        assert decode(State, make_state(mode=mode).encode()).mode is mode
+    assert [int(m) for m in FlightMode][:9] == list(range(9))  # the values before them did not move

@@ -1,0 +1,47 @@
+"""Ground control's view: what ``ctl status`` / ``ctl monitor`` print for each agent."""
+
+from __future__ import annotations
+
+import time
+
+from rich.console import Console
+
+from companion import wire
+from companion.ctl import MODE_LABELS, SwarmView, mode_label
+from companion.statemachine import Phase
+from tests.companion.daemon_harness import make_config
+
+
+def render(view: SwarmView) -> str:
+    console = Console(record=True, width=200, color_system=None)
+    console.print(view.table())
+    return console.export_text()
+
+
+def heard(view: SwarmView, agent: int, mode: wire.FlightMode) -> None:
+    now = time.time()
+    view.states[agent] = (wire.State(sender=agent, seq=0, send_time=now, k=1, meas_time=now, dim=2,
+                                     position=(float(agent), 0.0, 0.0), velocity=(0.0, 0.0, 0.0), mode=mode), now)
+
+
+def test_hover_and_the_failsafes_are_shown_as_different_things():
+    cfg = make_config()
+    view = SwarmView(cfg)
+    shown = {}
+    for phase in (Phase.HOVER, Phase.HOLD, Phase.FAILSAFE_LAND, Phase.STANDDOWN):
+        heard(view, 1, phase.flight_mode)
+        row = next(line for line in render(view).splitlines() if line.strip().startswith(("1 ", "│ 1 ", "┃ 1 ")))
+        shown[phase] = row
+    assert "hover" in shown[Phase.HOVER] and "failsafe" not in shown[Phase.HOVER]
+    assert "hold (failsafe)" in shown[Phase.HOLD]
+    assert "failsafe land" in shown[Phase.FAILSAFE_LAND]
+    assert "standdown" in shown[Phase.STANDDOWN]
+    assert len(set(shown.values())) == 4
+
+
+def test_every_phase_has_a_label_and_failsafes_are_marked():
+    labels = {mode_label(p.flight_mode) for p in Phase if p.is_airborne}
+    assert len(labels) == len([p for p in Phase if p.is_airborne])
+    assert set(MODE_LABELS) == set(wire.FlightMode)
+    assert mode_label(wire.FlightMode.HOLD, markup=True) == "[bold red]hold (failsafe)[/bold red]"
+    assert mode_label(wire.FlightMode.HOVER, markup=True) == "hover"
