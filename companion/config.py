@@ -258,6 +258,20 @@ class TransportConfig(Strict):
     zenoh: dict[str, Any] = Field(default_factory=dict, description="passthrough: zenoh config key -> JSON value")
 
 
+class EkfOrigin(Strict):
+    """PX4 needs a global origin for its own take-off, hold and land; indoors nothing gives it one."""
+
+    mode: Literal["auto", "never"] = Field(
+        "auto", description="auto: once mocap is forwarded and EKF2 has a local position (vision fusion has "
+                            "started) but still no global position after `delay`, send SET_GPS_GLOBAL_ORIGIN; "
+                            "never: send none (GNSS, or set by hand)")
+    latitude: Annotated[float, Field(ge=-90, le=90)] = Field(47.397742, description="deg (default: PX4 SITL's home)")
+    longitude: Annotated[float, Field(ge=-180, le=180)] = Field(8.545594, description="deg")
+    altitude: Finite = Field(488.0, description="m AMSL")
+    delay: NonNeg = Field(2.0, description="s of valid local position before the origin is sent (sent earlier, "
+                                           "before vision fusion starts, EKF2's height comes out wrong)")
+
+
 class VehicleConfig(Strict):
     """The vehicle driver: ``sim`` (in-process plant) or ``mavsdk`` (PX4)."""
 
@@ -270,7 +284,13 @@ class VehicleConfig(Strict):
     yaw_deg: Finite = 0.0
     connect_timeout: Positive = 30.0
     offboard_retries: Annotated[int, Field(ge=0, le=20)] = 3
-    mocap_forward: Literal["odometry", "vision_position", "none"] = "odometry"
+    mocap_forward: Literal["odometry", "vision_position", "none"] = Field(
+        "vision_position",
+        description="how mocap poses reach EKF2: vision_position (VISION_POSITION_ESTIMATE, NED: EKF2 aligns its "
+                    "heading and arms without GPS), odometry (ODOMETRY in MAVSDK's LOCAL_FRD frame: PX4 v1.16 does "
+                    "not align its heading from it, so it arms only with GPS) or none")
+    ekf_origin: EkfOrigin = Field(default_factory=lambda: EkfOrigin(),
+                                  description="the EKF2 global origin set for flight without GNSS")
     set_parameters: dict[str, float] = Field(
         default_factory=dict, description="PX4 parameters to set at start (restored at exit); none by default")
     plant: Literal["ideal", "realistic"] = Field("realistic", description="sim driver: the plant model")

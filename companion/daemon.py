@@ -27,6 +27,7 @@ import asyncio
 import gc
 import json
 import logging
+import math
 import signal
 import threading
 import time
@@ -53,6 +54,7 @@ log = logging.getLogger("companion")
 HEIGHT_P = 1.0  # height hold for axes = 2: v_z = HEIGHT_P (z_ref - z)
 HOLD_P = 0.95  # position hold while streaming (HOVER): v = HOLD_P (p_ref - p), as PX4's MPC_XY_P
 GROUND_ID = 0  # the ground station's sender id
+GROUND_Z_MAX = 1.5  # m: a ground level measured beyond this before take-off is not trusted
 TAKEOVER_SETTLE = 2.0  # s after a mode command before a different autopilot mode counts as a takeover
 
 
@@ -149,6 +151,7 @@ class Daemon:
         self.watchdog: Watchdog | None = None
         self.hold_point: np.ndarray | None = None
         self.altitude = cfg.vehicle.takeoff_altitude
+        self.ground_z = 0.0  # z measured on the ground at the take-off command
         self._arrived = asyncio.Event()
         self._pending: list[tuple[object, str]] = []  # (event, detail) raised outside the tick
         self._tasks: set[asyncio.Task] = set()
@@ -227,6 +230,16 @@ class Daemon:
             except Exception as exc:  # a failed check is reported, not fatal
                 log.warning("preflight check failed: %s", exc)
 
+    def _ground_level(self) -> float:
+        """The height measured on the ground before take-off (0 if unknown or implausible,
+        beyond GROUND_Z_MAX): the geofence's and the hover height's z are relative to it."""
+        pose = self.mocap.latest() if self.mocap is not None else None
+        z = float(pose.position[2]) if pose is not None else 0.0
+        if not math.isfinite(z) or abs(z) > GROUND_Z_MAX:
+            log.warning("ground level z = %.3f m before take-off is implausible: using 0", z)
+            return 0.0
+        return z
+
     def _agent_index(self) -> int:
         return next(m for m, a in enumerate(self.cfg.agents) if a.id == self.id)
 
@@ -275,6 +288,8 @@ class Daemon:
         C = wire.Command
         if msg.command == C.TAKEOFF:
             self.altitude = msg.arg if msg.arg > 0 else self.cfg.vehicle.takeoff_altitude
+            if not self.sm.is_airborne:
+                self.ground_z = self._ground_level()
             self._post(S.CmdTakeoff(self.altitude), "ground: takeoff")
         elif msg.command == C.START:
             self._post(S.CmdStart(msg.epoch), f"ground: start at {msg.epoch:.3f}")
@@ -383,7 +398,7 @@ class Daemon:
                     await v.kill()
                 if action in (S.Action.TAKEOFF, S.Action.START_OFFBOARD, S.Action.HOLD, S.Action.LAND):
                     # the takeover check counts from when the vehicle accepted the mode, not when we asked
-                    self.sm.commanded_at = self.now()
+                    self.sm.command_accepted(self.now())
             except VehicleError as exc:
                 self._event("vehicle_refused", f"{action.name}: {exc}")
                 if action == S.Action.START_OFFBOARD:
@@ -452,6 +467,7 @@ class Daemon:
                 self._fire(S.ReachedAltitude())
             # A mode we did not command, seen on two ticks in a row and at least TAKEOVER_SETTLE after our own
             # command (PX4 reports its mode in the 1 Hz heartbeat): a pilot or PX4 took over.
+            self.sm.note_mode(vs.mode)
             if vs.armed and self.sm.takeover_suspected(vs.mode, now, settle=TAKEOVER_SETTLE):
                 self._takeover_ticks += 1
                 if self._takeover_ticks >= 2:
@@ -460,7 +476,9 @@ class Daemon:
             else:
                 self._takeover_ticks = 0
         if pose is not None and self.sm.is_airborne:
-            why = self.geofence.breach(pose.position)
+            # z from the take-off ground; no floor while PX4's own take-off climbs from it
+            why = self.geofence.breach(pose.position, ground_z=self.ground_z,
+                                       floor=self.sm.phase != S.Phase.TAKEOFF)
             if why:
                 self._fire(S.GeofenceBreach(why), why)
 
@@ -573,7 +591,7 @@ class Daemon:
         v_sp[:d] = v3[:d] + self.T * u
         a_sp[:d] = u
         if d == 2:
-            v_sp[2] = HEIGHT_P * (self.altitude - p3[2])
+            v_sp[2] = HEIGHT_P * (self.ground_z + self.altitude - p3[2])
         positions = {j: q[:d] for j, q in self.neighbours.positions(now).items()}
         for j, q in positions.items():  # a pair counts once it has been apart (simulated PX4s may share a spawn point)
             if np.linalg.norm(q - p3[:d]) > self.cfg.safety.min_separation:
@@ -589,7 +607,7 @@ class Daemon:
         """Hold the point where streaming started (HOVER before START, or before the epoch)."""
         if self.hold_point is None:
             self.hold_point = np.array(p3, dtype=float)
-            self.hold_point[2] = max(self.hold_point[2], 0.2)
+            self.hold_point[2] = max(self.hold_point[2], self.ground_z + 0.2)
         err = self.hold_point - p3
         return HOLD_P * err, np.zeros(3)
 

@@ -185,18 +185,28 @@ class Geofence:
         q = _vec3("position", p)
         return bool(np.all(np.isfinite(q)) and np.all(q >= self.min) and np.all(q <= self.max))
 
-    def breach(self, p: Any) -> str | None:
+    def breach(self, p: Any, *, ground_z: float = 0.0, floor: bool = True) -> str | None:
         """``None`` inside the fence, else what is wrong, naming every axis and side
-        (e.g. ``"x above max (5.200 > 5.000 m)"``)."""
+        (e.g. ``"x above max (5.200 > 5.000 m)"``).
+
+        ``ground_z``: z is judged as the height above this ground level (the height
+        measured where the vehicle took off: an EKF's local z on the ground is not 0,
+        and mocap noise puts a vehicle on the floor below z = 0). ``floor=False`` skips
+        the z-min side (during take-off, when the vehicle starts on the floor)."""
         q = _vec3("position", p)
         if not np.all(np.isfinite(q)):
             return f"position is not finite: {q.tolist()}"
+        if not math.isfinite(ground_z):
+            raise ValueError(f"ground_z must be finite, got {ground_z!r}")
+        q = q.copy()
+        q[2] -= ground_z
         problems = []
         for axis, value, lo, hi in zip(_AXES, q, self.min, self.max):
-            if value < lo:
-                problems.append(f"{axis} below min ({value:.3f} < {lo:.3f} m)")
+            where = f" above the take-off ground at z = {ground_z:.3f} m" if axis == "z" and ground_z else ""
+            if value < lo and (floor or axis != "z"):
+                problems.append(f"{axis} below min ({value:.3f} < {lo:.3f} m{where})")
             elif value > hi:
-                problems.append(f"{axis} above max ({value:.3f} > {hi:.3f} m)")
+                problems.append(f"{axis} above max ({value:.3f} > {hi:.3f} m{where})")
         return "; ".join(problems) or None
 
     def hold_point(self, p: Any, margin: float | None = None) -> np.ndarray:

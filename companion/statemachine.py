@@ -70,16 +70,20 @@ STANDDOWN; AIRBORNE = FLYING + STANDDOWN; ALL. The table is the output of
     HOVER                          OffboardRefused                               -> (stay)        AUTOPILOT_HOLD
     FORMATION                      OffboardRefused                               -> HOVER         AUTOPILOT_HOLD
     CONNECTED,ARMED,LANDED         VehicleLost                                   -> BOOT          -
-    NOMINAL                        MocapLost                                     -> HOLD          AUTOPILOT_HOLD
+    TAKEOFF                        MocapLost                                     -> HOLD          -
+    HOVER,FORMATION                MocapLost                                     -> HOLD          AUTOPILOT_HOLD
     HOLD                           MocapLost                                     -> (stay)        -
     WINDING_DOWN                   MocapLost                                     -> (stay)        -
     HOLD                           MocapRecovered                 [mocap_only]   -> HOVER         -
     HOLD                           MocapRecovered                 [mocap_hold]   -> (stay)        -
     CONTROLLED                     MocapLostLong                                 -> FAILSAFE_LAND AUTOPILOT_LAND
     WINDING_DOWN                   MocapLostLong                                 -> (stay)        -
-    NOMINAL                        GeofenceBreach                                -> HOLD          AUTOPILOT_HOLD
-    NOMINAL                        SeparationViolation                           -> HOLD          AUTOPILOT_HOLD
-    NOMINAL                        LoopStalled                                   -> HOLD          AUTOPILOT_HOLD
+    TAKEOFF                        GeofenceBreach                                -> HOLD          -
+    TAKEOFF                        SeparationViolation                           -> HOLD          -
+    TAKEOFF                        LoopStalled                                   -> HOLD          -
+    HOVER,FORMATION                GeofenceBreach                                -> HOLD          AUTOPILOT_HOLD
+    HOVER,FORMATION                SeparationViolation                           -> HOLD          AUTOPILOT_HOLD
+    HOVER,FORMATION                LoopStalled                                   -> HOLD          AUTOPILOT_HOLD
     HOLD                           GeofenceBreach                                -> (stay)        -
     HOLD                           SeparationViolation                           -> (stay)        -
     HOLD                           LoopStalled                                   -> (stay)        -
@@ -154,7 +158,9 @@ Design choices
   - OffboardRefused is also honoured in FORMATION: the daemon may change the
     phase before ``start_offboard`` answers.
   - GeofenceBreach, SeparationViolation and LoopStalled hold from every
-    NOMINAL phase.
+    NOMINAL phase. In TAKEOFF they (and MocapLost) enter HOLD without a
+    hold command: PX4's own take-off ends in its own hold, and a hold
+    command sent while it climbs would race it.
 * **Event derivation** is the caller's job. Landed and Disarmed are safe to
   send from state levels in WINDING_DOWN and LANDED. Use edges elsewhere:
   right after ARM the telemetry may still read disarmed.
@@ -552,14 +558,17 @@ TABLE: Final[tuple[Rule, ...]] = (
     _rule(P.FORMATION, OffboardRefused, P.HOVER, A.AUTOPILOT_HOLD),
     _rule({P.CONNECTED, P.ARMED, P.LANDED}, VehicleLost, P.BOOT),
     # ---- failsafes
-    _rule(NOMINAL, MocapLost, P.HOLD, A.AUTOPILOT_HOLD),
+    # during PX4's own take-off a hold command would race it: PX4 ends its take-off in its own hold
+    _rule(P.TAKEOFF, MocapLost, P.HOLD),
+    _rule({P.HOVER, P.FORMATION}, MocapLost, P.HOLD, A.AUTOPILOT_HOLD),
     _rule(P.HOLD, MocapLost, None),
     _rule(WINDING_DOWN, MocapLost, None),
     _rule(P.HOLD, MocapRecovered, P.HOVER, guard="mocap_only"),
     _rule(P.HOLD, MocapRecovered, None, guard="mocap_hold"),
     _rule(CONTROLLED, MocapLostLong, P.FAILSAFE_LAND, A.AUTOPILOT_LAND),
     _rule(WINDING_DOWN, MocapLostLong, None),
-    *(_rule(NOMINAL, ev, P.HOLD, A.AUTOPILOT_HOLD) for ev in _HOLD_TRIGGERS),
+    *(_rule(P.TAKEOFF, ev, P.HOLD) for ev in _HOLD_TRIGGERS),
+    *(_rule({P.HOVER, P.FORMATION}, ev, P.HOLD, A.AUTOPILOT_HOLD) for ev in _HOLD_TRIGGERS),
     *(_rule(P.HOLD, ev, None) for ev in _HOLD_TRIGGERS),
     *(_rule(WINDING_DOWN, ev, None) for ev in _HOLD_TRIGGERS),
     _rule(P.HOLD, HoldTimeout, P.FAILSAFE_LAND, A.AUTOPILOT_LAND),
@@ -715,6 +724,11 @@ _COMMANDED_BY: Final[dict[Action, AutopilotMode | None]] = {
 }
 
 
+#: s after a mode command during which the mode of an earlier command of ours is still no takeover,
+#: until the autopilot shows the new mode (PX4 heartbeats at 1 Hz; a take-off may still be climbing).
+SUPERSEDED_GRACE: Final = 8.0
+
+
 class FlightStateMachine:
     """One vehicle's flight phase. See the module docstring for the table.
 
@@ -746,6 +760,10 @@ class FlightStateMachine:
         self.hold_deadline: float | None = None
         self.commanded: AutopilotMode | None = None  # the last autopilot mode we asked for
         self.commanded_at: float = math.nan
+        # modes of earlier commands, still acceptable until the newest command is seen to take effect
+        # (a HOLD asked for while PX4 is still in its take-off is no takeover while PX4 shows TAKEOFF)
+        self.superseded: frozenset[AutopilotMode] = frozenset()
+        self.commanded_seen = False
         # (event type, hold causes) already reported in this phase: a no-op repeat returns None
         self._noted: set[tuple[type[Event], frozenset[str]]] = set()
 
@@ -818,7 +836,24 @@ class FlightStateMachine:
             return False
         if expected is None or mode is AutopilotMode.UNKNOWN or mode in expected:
             return False
+        if not self.commanded_seen and mode in self.superseded and now - self.commanded_at < SUPERSEDED_GRACE:
+            return False  # our earlier command still in force: the newer one has not taken effect yet
         return not (now - self.commanded_at < settle)
+
+    def note_mode(self, mode: AutopilotMode | str) -> None:
+        """The autopilot reports ``mode``: once it is one the newest command asked for, the
+        modes of earlier commands stop being acceptable."""
+        try:
+            mode = AutopilotMode(mode)
+        except ValueError:
+            return
+        if self.commanded is not None and mode in _EXPECTED_MODES[self.commanded]:
+            self.commanded_seen, self.superseded = True, frozenset()
+
+    def command_accepted(self, now: float) -> None:
+        """The vehicle accepted the mode command of the last transition: the takeover check's
+        settle time counts from here, not from when it was asked."""
+        self.commanded_at = now
 
     # ---------------------------------------------------------------- events
 
@@ -850,10 +885,16 @@ class FlightStateMachine:
         actions = list(rule.actions)
         for act in actions:
             if act in _COMMANDED_BY:
-                self.commanded = _COMMANDED_BY[act]
+                new_mode = _COMMANDED_BY[act]
+                if new_mode is not None and new_mode != self.commanded:
+                    older = self.superseded if not self.commanded_seen else frozenset()
+                    if self.commanded is not None:
+                        older |= _EXPECTED_MODES[self.commanded]
+                    self.superseded, self.commanded_seen = older, False
+                self.commanded = new_mode
                 self.commanded_at = now
         if dst in GROUND or dst is Phase.KILLED:
-            self.commanded = None
+            self.commanded, self.superseded, self.commanded_seen = None, frozenset(), False
         reason = f"{event.describe()} in {src.name}"
         if rule.guard:
             reason += f" [{rule.guard}]"

@@ -80,6 +80,10 @@ LOCAL_POSITION_FRESH = 0.5  # s: LOCAL_POSITION_NED this recent counts as a vali
 BATTERY_MIN = 0.3  # preflight: remaining fraction
 COMMAND_TIMEOUT = 10.0  # s: bound on one MAVSDK command (MAVSDK retries and times out itself first)
 PARAM_TIMEOUT = 5.0  # s: bound on one parameter read/write
+PREFLIGHT_WAIT = 5.0  # s: preflight waits this long for the first health and battery telemetry
+ORIGIN_RETRY = 3.0  # s between SET_GPS_GLOBAL_ORIGIN attempts while EKF2 shows no global position
+ORIGIN_ATTEMPTS = 5
+LATENCY_REPORT_AFTER = 200  # forwarded poses before the mocap latency vs EKF2_EV_DELAY is reported
 
 BASE_PORT = 14540  # PX4 SITL: instance i sends to 14540 + i
 
@@ -186,7 +190,15 @@ def check_parameter(name: str, value: float) -> tuple[bool, str]:
     return True, f"{value:g}"
 
 
-PREFLIGHT_PARAMETERS = ("EKF2_EV_CTRL", "EKF2_HGT_REF", "COM_OF_LOSS_T", "COM_OBL_RC_ACT", "COM_RC_IN_MODE")
+def recommended_ev_delay_ms(latency_s: float, link_ms: float = 1.0) -> float:
+    """EKF2_EV_DELAY (ms) for a measured capture -> MAVSDK latency: PX4 v1.16 stamps a vision pose
+    with its arrival time (timestamp_sample = arrival), so EKF2_EV_DELAY must cover the whole
+    capture -> arrival time; ``link_ms`` adds the MAVLink hop (serial at 921600 baud: about 1 ms)."""
+    return max(0.0, latency_s * 1e3 + link_ms) if math.isfinite(latency_s) else math.nan
+
+
+PREFLIGHT_PARAMETERS = ("EKF2_EV_CTRL", "EKF2_HGT_REF", "EKF2_EV_DELAY", "COM_OF_LOSS_T", "COM_OBL_RC_ACT",
+                        "COM_RC_IN_MODE")
 TAKEOFF_ALT_PARAM = "MIS_TAKEOFF_ALT"
 
 
@@ -255,6 +267,9 @@ class MavsdkVehicle(Vehicle):
         self.mocap_sent = 0
         self.mocap_errors = 0
         self.safe_setpoints = 0
+        self.origin_sent = 0
+        self._direct = None  # MavlinkDirect plugin: SET_GPS_GLOBAL_ORIGIN
+        self._mocap_latency: list[float] = []  # s, swarm clock: capture -> handed to MAVSDK
         # parameters: name -> (original value, kind) of what we changed
         self._changed: dict[str, tuple[float, str]] = {}
 
@@ -294,6 +309,13 @@ class MavsdkVehicle(Vehicle):
         self._telemetry = Telemetry(self._raw)
         self._offboard = Offboard(self._raw)
         self._mocap = Mocap(self._raw)
+        try:
+            from mavsdk.plugins.mavlink_direct import MavlinkDirect
+
+            self._direct = MavlinkDirect(self._raw)
+        except Exception as exc:  # pragma: no cover - an old binding: no EKF origin from us
+            log.warning("agent %d: MAVSDK's MavlinkDirect is not available (%s): no EKF origin can be set",
+                        self.agent_id, exc)
         self._action = ActionAsync(system)
         self._param = ParamAsync(system)
         self._subscribe()
@@ -309,6 +331,8 @@ class MavsdkVehicle(Vehicle):
             raise
         self._tasks = [asyncio.create_task(self._stream_loop(), name=f"mavsdk-stream-{self.agent_id}"),
                        asyncio.create_task(self._link_monitor(), name=f"mavsdk-link-{self.agent_id}")]
+        if self.cfg.ekf_origin.mode == "auto" and self.cfg.mocap_forward != "none":
+            self._tasks.append(asyncio.create_task(self._origin_monitor(), name=f"mavsdk-origin-{self.agent_id}"))
         log.info("agent %d: autopilot (system %d) on %s", self.agent_id, await system.get_system_id(),
                  self.connection)
 
@@ -398,7 +422,7 @@ class MavsdkVehicle(Vehicle):
                 self._raw.unsubscribe_is_connected(self._is_connected_sub)
             with self._off_lock:
                 plugins, self._offboard = [self._offboard], None
-            plugins += [self._telemetry, self._mocap]
+            plugins += [self._telemetry, self._mocap, self._direct]
             for p in plugins:
                 if p is not None:
                     p.destroy()
@@ -407,7 +431,7 @@ class MavsdkVehicle(Vehicle):
                     p.destroy()
         except Exception:  # pragma: no cover
             log.exception("agent %d: error releasing MAVSDK plugins", self.agent_id)
-        self._telemetry = self._mocap = self._action = self._param = None
+        self._telemetry = self._mocap = self._action = self._param = self._direct = None
         self._is_connected_sub = None
         if self._raw is not None:
             try:
@@ -471,12 +495,106 @@ class MavsdkVehicle(Vehicle):
                 self._was_connected = ok
             await asyncio.sleep(0.1)
 
+    # ------------------------------------------------------------ EKF origin
+    def send_ekf_origin(self) -> bool:
+        """SET_GPS_GLOBAL_ORIGIN with the configured origin (through MAVSDK's MavlinkDirect);
+        True if it was handed to MAVSDK. Any thread, never raises."""
+        import json
+
+        o = self.cfg.ekf_origin
+        direct, raw = self._direct, self._raw
+        if direct is None or raw is None:
+            return False
+        try:
+            from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+            target = raw.get_system_id()
+            fields = {"target_system": int(target), "latitude": int(round(o.latitude * 1e7)),
+                      "longitude": int(round(o.longitude * 1e7)), "altitude": int(round(o.altitude * 1e3)),
+                      "time_usec": int(self.clock() * 1e6)}
+            direct.send_message(MavlinkMessage(message_name="SET_GPS_GLOBAL_ORIGIN", target_system_id=target,
+                                               fields_json=json.dumps(fields)))
+        except Exception as exc:
+            log.warning("agent %d: EKF origin not sent: %s", self.agent_id, exc)
+            return False
+        self.origin_sent += 1
+        return True
+
+    async def _origin_monitor(self) -> None:
+        """Without GNSS, EKF2 has a local position from vision but no global one, and PX4's own
+        take-off, hold and land refuse to run. Once poses are forwarded and the local position has
+        been valid for ``ekf_origin.delay`` (vision fusion has started; an origin sent before that
+        gave a height hundreds of metres off on SITL), send the configured origin, and again every
+        ORIGIN_RETRY s until EKF2 reports a global position (at most ORIGIN_ATTEMPTS times). Also
+        reports, once, the measured mocap latency against EKF2_EV_DELAY: PX4 stamps a vision pose
+        with its arrival time, so only EKF2_EV_DELAY compensates the latency."""
+        o = self.cfg.ekf_origin
+        local_since: float | None = None
+        last_try = -math.inf
+        attempts = 0
+        reported = False
+        while True:
+            await asyncio.sleep(0.2)
+            now = time.monotonic()
+            with self._lock:
+                h = self._health
+            if not reported and len(self._mocap_latency) >= LATENCY_REPORT_AFTER:
+                reported = True
+                await self._report_mocap_latency()
+            if h is None or self.mocap_sent == 0 or attempts >= ORIGIN_ATTEMPTS:
+                continue
+            if h.is_global_position_ok:
+                if attempts:
+                    log.info("agent %d: EKF2 has a global position (origin %.6f, %.6f, %.1f m)", self.agent_id,
+                             o.latitude, o.longitude, o.altitude)
+                    attempts = ORIGIN_ATTEMPTS  # done
+                local_since = None
+                continue
+            if not h.is_local_position_ok:
+                local_since = None
+                continue
+            local_since = now if local_since is None else local_since
+            if now - local_since >= o.delay and now - last_try >= ORIGIN_RETRY:
+                last_try = now
+                attempts += 1
+                if self.send_ekf_origin():
+                    log.info("agent %d: EKF origin set to %.6f, %.6f, %.1f m (attempt %d): vision fused, "
+                             "no global position", self.agent_id, o.latitude, o.longitude, o.altitude, attempts)
+                if attempts >= ORIGIN_ATTEMPTS:
+                    log.warning("agent %d: EKF2 still has no global position after %d origins: PX4's take-off, "
+                                "hold and land may refuse (check EKF2_EV_CTRL, EKF2_HGT_REF)", self.agent_id, attempts)
+
+    def mocap_latency(self) -> dict[str, float]:
+        """Capture -> handed to MAVSDK (s, swarm clock) of the forwarded poses so far: p50, p95, n."""
+        lat = np.asarray(self._mocap_latency[-1000:], dtype=float)
+        if lat.size == 0:
+            return {"n": 0, "p50": math.nan, "p95": math.nan}
+        return {"n": int(lat.size), "p50": float(np.percentile(lat, 50)), "p95": float(np.percentile(lat, 95))}
+
+    async def _report_mocap_latency(self) -> None:
+        m = self.mocap_latency()
+        try:
+            delay_ms, _ = await self._get_param("EKF2_EV_DELAY")
+        except VehicleError:
+            delay_ms = math.nan
+        advice = recommended_ev_delay_ms(m["p50"])
+        log.info("agent %d: mocap capture -> PX4 latency p50 %.1f ms, p95 %.1f ms; EKF2_EV_DELAY is %g ms%s",
+                 self.agent_id, m["p50"] * 1e3, m["p95"] * 1e3, delay_ms,
+                 "" if not math.isfinite(delay_ms) or abs(delay_ms - advice) <= 5.0 else
+                 f" (PX4 stamps vision with its arrival time: set EKF2_EV_DELAY to about {advice:.0f} ms)")
+
     # ------------------------------------------------------------ checks
     async def preflight(self) -> list[tuple[str, bool, str]]:
         """What matters before an offboard mocap flight: (name, ok, detail) per check.
         Reads PX4 parameters; never writes any."""
         self._require_link("preflight")
         report: list[tuple[str, bool, str]] = []
+        end = time.monotonic() + PREFLIGHT_WAIT  # judge health and battery on telemetry, not on its absence
+        while time.monotonic() < end:
+            with self._lock:
+                if self._health is not None and math.isfinite(self._battery):
+                    break
+            await asyncio.sleep(0.05)
         with self._lock:
             h = self._health
             fresh = self._position_fresh()
@@ -845,6 +963,10 @@ class MavsdkVehicle(Vehicle):
                 log.warning("agent %d: mocap not forwarded (%d so far): %s", self.agent_id, self.mocap_errors, exc)
             return False
         self.mocap_sent += 1
+        if pose.meas_time > 0:
+            self._mocap_latency.append(self.clock() - pose.meas_time)
+            if len(self._mocap_latency) > 2000:
+                del self._mocap_latency[:1000]
         return True
 
 

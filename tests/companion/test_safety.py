@@ -134,6 +134,22 @@ def test_geofence_breach_names_axis_and_side():
     assert "not finite" in FENCE.breach([0.0, math.inf, 1.0])
 
 
+def test_geofence_judges_z_from_the_take_off_ground():
+    g = Geofence([-5, -5, 0], [5, 5, 3])
+    # an EKF's local z on the ground reads -0.8 m: 0.4 m above that ground is inside
+    assert g.breach([0, 0, -0.4], ground_z=-0.8) is None
+    why = g.breach([0, 0, 2.5], ground_z=-0.8)
+    assert why is not None and "z above max (3.300 > 3.000 m above the take-off ground at z = -0.800 m)" in why
+
+
+def test_geofence_without_floor_ignores_only_z_min():
+    g = Geofence([-5, -5, 0], [5, 5, 3])
+    assert g.breach([0, 0, -0.0005], floor=False) is None  # mocap noise on the floor, during take-off
+    assert "z below min" in g.breach([0, 0, -0.0005])
+    assert "x above max" in g.breach([6, 0, -0.2], floor=False)
+    assert "z above max" in g.breach([0, 0, 3.2], floor=False)
+
+
 def test_geofence_hold_point():
     assert FENCE.hold_point([1.0, -2.0, 1.5]).tolist() == [1.0, -2.0, 1.5]  # well inside: stay
     assert FENCE.hold_point([5.3, -9.0, 3.2]).tolist() == [4.5, -4.5, 2.5]  # outside: just inside

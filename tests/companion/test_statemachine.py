@@ -316,8 +316,44 @@ def test_hold_timeout_event_lands_any_hold_and_is_stale_elsewhere():
 def test_hold_triggers_hold_from_every_nominal_phase(phase, event):
     sm = machine_in(phase)
     tr = fire(sm, event)
-    assert (tr.target, tr.actions) == (P.HOLD, [Action.AUTOPILOT_HOLD])
+    # in TAKEOFF no hold command: PX4's own take-off ends in its own hold (a command would race it)
+    expected = [] if phase is P.TAKEOFF else [Action.AUTOPILOT_HOLD]
+    assert (tr.target, tr.actions) == (P.HOLD, expected)
     assert sm.hold_causes == {type(event).__name__} and sm.hold_deadline is not None
+
+
+def test_mocap_loss_during_take_off_holds_without_racing_the_take_off():
+    sm = machine_in(P.TAKEOFF)
+    tr = fire(sm, MocapLost())
+    assert (tr.target, tr.actions) == (P.HOLD, [])
+    assert sm.expected_modes == {AutopilotMode.TAKEOFF, AutopilotMode.HOLD}
+
+
+def test_a_hold_commanded_during_take_off_is_no_takeover_while_px4_still_takes_off():
+    sm = machine_in(P.HOVER)  # PX4's take-off, then its own hold
+    t = now_of(sm)
+    sm.handle(LoopStalled(), t)  # HOLD: a hold command while PX4 may still show TAKEOFF
+    assert sm.expected_modes == {AutopilotMode.HOLD}
+    assert not sm.takeover_suspected(AutopilotMode.TAKEOFF, t + 5.0)
+    sm.note_mode(AutopilotMode.HOLD)  # the hold took effect: a later TAKEOFF is not ours any more
+    assert sm.takeover_suspected(AutopilotMode.TAKEOFF, t + 5.0)
+
+
+def test_a_pilot_mode_is_a_takeover_even_while_a_command_is_pending():
+    sm = machine_in(P.HOVER)
+    t = now_of(sm)
+    sm.handle(LoopStalled(), t)
+    assert sm.takeover_suspected(AutopilotMode.MANUAL, t + 5.0)
+
+
+def test_command_accepted_restarts_the_takeover_settle_time():
+    sm = machine_in(P.HOVER)
+    t = now_of(sm)
+    sm.handle(LoopStalled(), t)
+    sm.note_mode(AutopilotMode.HOLD)
+    sm.command_accepted(t + 4.0)
+    assert not sm.takeover_suspected(AutopilotMode.MANUAL, t + 5.0, settle=2.0)
+    assert sm.takeover_suspected(AutopilotMode.MANUAL, t + 6.5, settle=2.0)
 
 
 @pytest.mark.parametrize("phase", sorted(S.FLYING, key=lambda p: p.value))
@@ -492,6 +528,9 @@ def test_expected_modes_and_takeover_suspicion():
     tr = sm.handle(CmdStart(t + 5), t + 1.0)
     assert sm.expected_modes == {AutopilotMode.OFFBOARD}
     assert not sm.takeover_suspected(AutopilotMode.HOLD, t + 1.5)  # offboard switch still settling
+    assert not sm.takeover_suspected(AutopilotMode.HOLD, t + 2.5)  # PX4's hold (ours) until OFFBOARD shows
+    assert sm.takeover_suspected(AutopilotMode.HOLD, t + 1.0 + S.SUPERSEDED_GRACE + 0.1)  # ... but not forever
+    sm.note_mode(AutopilotMode.OFFBOARD)
     assert sm.takeover_suspected(AutopilotMode.HOLD, t + 2.5)
     assert sm.takeover_suspected("manual", t + 2.5)
     assert not sm.takeover_suspected(AutopilotMode.OFFBOARD, t + 2.5)

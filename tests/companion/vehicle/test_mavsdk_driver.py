@@ -138,7 +138,7 @@ def test_mocap_messages_as_px4_ekf2_needs_them():
     vehicle_mocap_odometry, which EKF2 never reads. Microsecond stamps of the measurement time."""
     from mavsdk.plugins.mocap import Odometry
 
-    v = MavsdkVehicle(VehicleConfig(driver="mavsdk"), 1)
+    v = MavsdkVehicle(VehicleConfig(driver="mavsdk", mocap_forward="odometry"), 1)
     v._mocap = rec = RecordingMocap()
     pose = Pose(meas_time=1700000000.123456, recv_time=1700000000.2, position=np.array([1.0, 2.0, 3.0]),
                 quaternion=yaw_quat(0.0), velocity=np.array([1.0, 0.0, 0.0]))
@@ -164,6 +164,32 @@ def test_mocap_messages_as_px4_ekf2_needs_them():
     v.cfg = v.cfg.model_copy(update={"mocap_forward": "none"})
     assert not v.forward_mocap(pose)
     assert len(rec.sent) == 2
+
+
+def test_mocap_is_forwarded_as_a_vision_position_by_default():
+    """PX4 v1.16 aligns EKF2's heading from VISION_POSITION_ESTIMATE (NED) but not from ODOMETRY in
+    MAVSDK's LOCAL_FRD frame: without GPS only the first arms."""
+    v = MavsdkVehicle(VehicleConfig(driver="mavsdk"), 1)
+    v._mocap = rec = RecordingMocap()
+    assert v.forward_mocap(Pose(1.0, 1.0, np.array([1.0, 2.0, 3.0]), yaw_quat(0.0)))
+    assert rec.sent[-1][0] == "vision"
+
+
+def test_recommended_ev_delay_covers_capture_to_arrival():
+    from companion.vehicle.mavsdk_driver import recommended_ev_delay_ms
+
+    assert recommended_ev_delay_ms(0.012) == pytest.approx(13.0)
+    assert recommended_ev_delay_ms(0.012, link_ms=0.0) == pytest.approx(12.0)
+    assert math.isnan(recommended_ev_delay_ms(math.nan))
+
+
+def test_forwarded_poses_give_the_mocap_latency():
+    v = MavsdkVehicle(VehicleConfig(driver="mavsdk"), 1, clock=lambda: 100.0)
+    v._mocap = RecordingMocap()
+    for lag in (0.010, 0.020, 0.030):
+        assert v.forward_mocap(Pose(100.0 - lag, 100.0, np.zeros(3), yaw_quat(0.0)))
+    m = v.mocap_latency()
+    assert m["n"] == 3 and m["p50"] == pytest.approx(0.020)
 
 
 def test_flight_mode_mapping():
@@ -302,7 +328,7 @@ def test_connect_telemetry_preflight_and_no_parameter_written():
                 assert same_rotation(q, [S, 0, 0, S], tol=1e-4)  # PX4 yaw 0 (north) = ENU yaw 90
                 report = {name: (ok, detail) for name, ok, detail in await v.preflight()}
                 assert list(report) == ["local position", "battery", "armable", "EKF2_EV_CTRL", "EKF2_HGT_REF",
-                                        "COM_OF_LOSS_T", "COM_OBL_RC_ACT", "COM_RC_IN_MODE"]
+                                        "EKF2_EV_DELAY", "COM_OF_LOSS_T", "COM_OBL_RC_ACT", "COM_RC_IN_MODE"]
                 for name in ("local position", "battery", "armable", "COM_OF_LOSS_T", "COM_OBL_RC_ACT",
                              "COM_RC_IN_MODE"):
                     assert report[name][0], (name, report[name])
@@ -495,7 +521,7 @@ def test_mocap_forwarding_odometry_and_vision_position():
     async def go():
         inst = free_instance()
         with standin(inst, EKF2_EV_CTRL=15) as px4:
-            v = vehicle(inst)
+            v = vehicle(inst, mocap_forward="odometry")
             try:
                 await connected(v, px4)
                 now = time.time()
