@@ -41,7 +41,19 @@ def cmd_config_check(args) -> int:
             print(f"companion: error: {line}", file=sys.stderr)
         return 2
     print(f"{args.file}: ok: swarm {cfg.swarm!r}, {cfg.n} agents, T = {cfg.T:g} s, axes = {cfg.axes}")
+    for w in config_warnings(cfg):
+        print(f"WARNING: {w}")
     return 0
+
+
+def config_warnings(cfg) -> list[str]:
+    """What a valid config may still get wrong in flight (printed, the exit status unchanged)."""
+    from .core.stability import centre_drift_warning
+    from .scenario import build
+
+    sc = build(cfg)
+    drift = centre_drift_warning(sc.schedule, sc.tau, sc.tau_max, sc.gains, sc.T)
+    return [drift] if drift else []
 
 
 def check_report(cfg) -> tuple[dict, list[str], bool]:
@@ -90,6 +102,7 @@ def check_report(cfg) -> tuple[dict, list[str], bool]:
         lines.append(f"Algorithm 1 suggests k11 = {s.k11:g}, k12 = {s.k12:g}, k21 = {s.k21:g}, k22 = {s.k22:g} "
                      f"(Theorem 1 holds with d_max = {r.d_max:g}; numerically rho = "
                      f"{r.suggestion_numeric.rho_period:.6g})")
+    lines += [f"WARNING: {w}" for w in r.warnings]
     if r.passed:
         verdict = ("PASS: Theorem 1 holds" if r.theorem1_holds and nv.stable else
                    "PASS: Theorem 1 does not apply, but the numerical check finds the system stable")
@@ -106,6 +119,7 @@ def check_report(cfg) -> tuple[dict, list[str], bool]:
         "numeric": {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in nv.as_dict().items()},
         "suggestion": None if r.suggestion is None else r.suggestion.__dict__,
         "reasons": r.reasons,
+        "warnings": r.warnings,
     }
     return data, lines, r.passed
 

@@ -322,10 +322,49 @@ class CheckReport:
     suggestion: Gains | None
     suggestion_numeric: NumericVerdict | None
     reasons: list[str]
+    warnings: list[str] = field(default_factory=list)  # not failures: the exit status does not change
 
     @property
     def passed(self) -> bool:
         return not self.reasons
+
+
+def anchor_k11(schedule: Schedule, tau: np.ndarray, tau_max: int, gains: Gains, T: float,
+               tries: int = 8) -> tuple[float, NumericVerdict] | None:
+    """A small negative k11 that anchors the formation centre, with its numerical verdict.
+
+    Starts from k11 = -k12^2 / 4, which makes each agent's own-error loop
+    s^2 - k12 s - k11 critically damped (the centre settles without overshoot,
+    time constant 2 / |k12|; -0.25 for the usual k12 = -1), and halves it until the
+    numerical check finds the loop stable. None if no such value is found.
+    """
+    k11 = -(gains.k12 ** 2) / 4 if gains.k12 < 0 else -0.25
+    for _ in range(tries):
+        g = Gains(k11, gains.k12, gains.k21, gains.k22)
+        v = numeric_verdict(schedule, tau, tau_max, g, T, jsr_max_len=0)  # rho over the period; no JSR bound
+        if v.stable:
+            return k11, v
+        k11 /= 2
+    return None
+
+
+def centre_drift_warning(schedule: Schedule, tau: np.ndarray, tau_max: int, gains: Gains, T: float) -> str | None:
+    """The warning for k11 = 0 (None otherwise): the formation's centre is free to drift, and how to anchor it."""
+    if gains.k11 != 0:
+        return None
+    text = ("k11 = 0: protocol (5) has no absolute term, so the formation's centre is free to drift: the agents "
+            "converge to h_i plus a common offset h_R (Theorem 2), not to h_i, and anything that moves them all "
+            "alike (wind, an estimator bias) moves the whole formation (on real vehicles it drifted 5 m in 33 s). ")
+    if gains.k12 < 0:
+        text += (f"k12 = {gains.k12:g} < 0 alone only anchors the velocity: the common offset stops moving but stays "
+                 "where it got to. ")
+    found = anchor_k11(schedule, tau, tau_max, gains, T)
+    if found is None:
+        return text + "To anchor it, give k11 a small negative value (none tried here was numerically stable)."
+    k11, v = found
+    return text + (f"To anchor it, give k11 a small negative value, e.g. k11 = {k11:g} (the numerical check finds it "
+                   f"stable: rho = {v.rho_period:.6g} over one schedule period, error /1000 in about "
+                   f"{v.settling_time_s:.1f} s; Theorem 1 then does not apply).")
 
 
 def check(schedule: Schedule, tau: np.ndarray, tau_max: int, gains: Gains, T: float, feasibility_defect: float,
@@ -359,5 +398,6 @@ def check(schedule: Schedule, tau: np.ndarray, tau_max: int, gains: Gains, T: fl
     if not holds:
         suggestion = algorithm1_gains(gains, T, dm)
         sugg_verdict = numeric_verdict(schedule, tau, tau_max, suggestion, T)
+    drift = centre_drift_warning(schedule, tau, tau_max, gains, T)
     return CheckReport(dm, conds, holds, mu, feasibility_defect, feasible, verdict, suggestion,
-                       sugg_verdict, reasons)
+                       sugg_verdict, reasons, [drift] if drift else [])

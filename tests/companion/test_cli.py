@@ -102,3 +102,25 @@ def test_bad_config_prints_one_error_line(tmp_path, paper_yaml):
 def test_no_command_prints_help_and_exits_2():
     r = run()
     assert r.returncode == 2 and "usage" in r.stderr
+
+
+@pytest.mark.parametrize("command", [("check", "--config"), ("config", "check")])
+def test_k11_zero_warns_that_the_formation_centre_is_free_to_drift(tmp_path, paper_yaml, command):
+    r = run(*command, write(tmp_path, paper_yaml.replace("k11: -5.0", "k11: 0.0")))
+    assert r.returncode == 0, r.stdout + r.stderr  # a warning, not a failure
+    (line,) = [ln for ln in r.stdout.splitlines() if ln.startswith("WARNING: ")]
+    assert "k11 = 0" in line and "free to drift" in line and "common offset h_R" in line
+    assert "k12 = -1 < 0 alone only anchors the velocity" in line
+    assert "To anchor it, give k11 a small negative value, e.g. k11 = -0.25" in line and "stable" in line
+
+
+@pytest.mark.parametrize("command", [("check", "--config"), ("config", "check")])
+def test_no_drift_warning_when_k11_anchors_the_centre(command):
+    r = run(*command, PAPER)
+    assert r.returncode == 0 and "WARNING" not in r.stdout
+
+
+def test_check_json_lists_the_drift_warning(tmp_path, paper_yaml):
+    r = run("check", "--config", write(tmp_path, paper_yaml.replace("k11: -5.0", "k11: 0.0")), "--json")
+    (w,) = json.loads(r.stdout)["warnings"]
+    assert "free to drift" in w

@@ -401,3 +401,59 @@ def test_check_fails_literal_circle_with_feasibility_reason():
     assert r.feasible is False
     assert any("feasibility" in x for x in r.reasons), r.reasons
     assert not any("spanning tree" in x or "unstable" in x for x in r.reasons), r.reasons
+
+
+# ------------------------------------------------------- centre drift (k11 = 0)
+
+
+def _paper_parts():
+    from companion.config import load_config
+    from companion.scenario import build
+    from tests.conftest import EXAMPLES
+
+    sc = build(load_config(EXAMPLES / "paper_section4.yaml"))
+    return sc.schedule, sc.tau, sc.tau_max, sc.T
+
+
+def test_k11_zero_gets_a_drift_warning_with_a_stable_anchor():
+    from companion.core.stability import anchor_k11, centre_drift_warning, numeric_verdict
+
+    schedule, tau, tau_max, T = _paper_parts()
+    free = Gains(0.0, -1.0, 0.2, 0.4)
+    w = centre_drift_warning(schedule, tau, tau_max, free, T)
+    assert w is not None and "free to drift" in w and "k11 = -0.25" in w
+    k11, v = anchor_k11(schedule, tau, tau_max, free, T)
+    assert k11 == -0.25 and v.stable and not v.quotient  # anchored: the full state converges, not a quotient
+    assert numeric_verdict(schedule, tau, tau_max, Gains(k11, -1.0, 0.2, 0.4), T).stable
+    assert centre_drift_warning(schedule, tau, tau_max, Gains(-5.0, -1.0, 0.2, 0.4), T) is None
+
+
+def test_the_anchor_is_critical_damping_of_the_own_loop_and_backs_off_when_unstable():
+    from companion.core.stability import anchor_k11
+
+    schedule, tau, tau_max, T = _paper_parts()
+    assert anchor_k11(schedule, tau, tau_max, Gains(0.0, -2.0, 0.2, 0.4), T)[0] == -1.0  # -k12^2 / 4
+    assert anchor_k11(schedule, tau, tau_max, Gains(0.0, 1.0, 0.2, 0.4), T) is None  # k12 > 0: nothing helps
+
+
+def test_a_common_offset_stays_with_k11_zero_and_decays_with_the_anchor():
+    """The drift itself: every agent displaced alike, protocol (5) on the paper's schedule."""
+    from companion.core.protocol import EdgeSet, ErrorHistory, protocol_input
+
+    schedule, tau, tau_max, T = _paper_parts()
+    n = schedule.n
+    edge_sets = [EdgeSet.from_adjacency(g.A, tau, tau_max) for g in schedule.graphs]
+    final = {}
+    for k11 in (0.0, -0.25):
+        gains = Gains(k11, -1.0, 0.2, 0.4)
+        eps0 = np.zeros((n, 2, 1))
+        eps0[:, 0, 0] = 1.0  # the whole formation 1 m off, at rest
+        hist = ErrorHistory(eps0, tau_max)
+        for k in range(int(20 / T)):
+            e = edge_sets[schedule.graph_index(k)]
+            eps = hist.current
+            u = protocol_input(eps, np.zeros((n, 1)), hist.delayed(e), e.edge_i, e.a, gains)
+            hist.push(np.stack([eps[:, 0] + T * eps[:, 1], eps[:, 1] + T * u], axis=1))
+        final[k11] = float(np.abs(hist.current[:, 0]).max())
+    assert final[0.0] == pytest.approx(1.0, abs=1e-9)  # nothing pulls it back
+    assert final[-0.25] < 0.01
