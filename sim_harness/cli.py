@@ -117,6 +117,38 @@ def cmd_swarm(args) -> int:
     return 0 if all(c == 0 for c in info["exit_codes"].values()) else 1
 
 
+def cmd_sitl(args) -> int:
+    from . import sitl
+
+    try:
+        cfg = load_config(args.config)
+        build_dir = sitl.px4_build(args.px4)
+    except ConfigError as exc:
+        print(f"sim-harness: error: {exc.first()}", file=sys.stderr)
+        return 2
+    except sitl.SitlError as exc:
+        print(f"sim-harness: error: {exc}", file=sys.stderr)
+        return 2
+    results = []
+    for r in range(args.runs):
+        out = Path(args.out) / f"run{r + 1}" if args.runs > 1 else Path(args.out)
+        s = sitl.run(cfg, out, args.duration, px4=str(build_dir), hover=args.hover,
+                     make_figures=not args.no_figures)
+        results.append(s)
+        df = s.get("Df", {})
+        wander = s.get("hover_wander_rms_m", {})
+        compute = {j: t.get("compute_ms", {}).get("p99") for j, t in s.get("timing", {}).items()}
+        print(f"run {r + 1}: {'ok' if s['ok'] else 'FAILED'}"
+              + (f" ({s['error']})" if s.get("error") else "")
+              + f"; hover wander rms {', '.join(f'{w:.3f}' for w in wander.values())} m"
+              + (f"; Df t={df['from_s']:g}-{df['to_s']:.0f} s mean {df['mean']:.3f} max {df['max']:.3f}"
+                 f" (relative mean {df['relative_mean']:.3f})" if df else "")
+              + f"; tick compute p99 {', '.join(f'{c:.1f}' for c in compute.values() if c is not None)} ms"
+              + (f"; failsafes {s['failsafes']}" if s.get("failsafes") else "")
+              + f"; {out / 'summary.json'}")
+    return 0 if all(s["ok"] for s in results) else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sim-harness", description="Simulate a companion swarm in one process.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
@@ -135,6 +167,16 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--plant", choices=["ideal", "realistic"], help="override vehicle.plant")
     sw.add_argument("--no-figures", action="store_true")
     sw.set_defaults(func=cmd_swarm)
+    st = sub.add_parser("sitl", help="fly the swarm on real PX4 SITL (SIH) instances: PX4_SITL=<build dir>")
+    st.add_argument("--config", required=True, metavar="FILE")
+    st.add_argument("--out", required=True, metavar="DIR")
+    st.add_argument("--duration", type=float, default=40.0, metavar="S", help="seconds of formation (default 40)")
+    st.add_argument("--hover", type=float, default=8.0, metavar="S",
+                    help="seconds of the daemons' own hover setpoints before the epoch (default 8)")
+    st.add_argument("--runs", type=int, default=1, metavar="N", help="fly the mission N times (default 1)")
+    st.add_argument("--px4", metavar="DIR", help="the PX4 build directory (default: $PX4_SITL)")
+    st.add_argument("--no-figures", action="store_true")
+    st.set_defaults(func=cmd_sitl)
     pp = sub.add_parser("paper", help="reproduce the paper's Section 4 with a report")
     pp.add_argument("--out", required=True, metavar="DIR")
     pp.set_defaults(func=cmd_paper)

@@ -505,6 +505,8 @@ class PX4StandIn:
     params: overrides of :data:`PARAM_DEFAULTS`.
     rate_hz: physics / control rate (PX4 runs the position controller at the estimator rate).
     max_setpoints: length of the :attr:`setpoints` record.
+    ground_z: the ENU height the local estimate reads on the ground without vision height (PX4 v1.16
+        SIH with its GNSS-based EKF2 read -0.27 and -0.80 m); the estimate keeps that bias in flight.
     """
 
     def __init__(
@@ -522,6 +524,7 @@ class PX4StandIn:
         params: dict[str, float] | None = None,
         rate_hz: float = 100.0,
         max_setpoints: int = 100_000,
+        ground_z: float = 0.0,
     ) -> None:
         if not 0 <= instance <= 253:
             raise ValueError(f"instance must be in 0..253, got {instance}")
@@ -558,6 +561,7 @@ class PX4StandIn:
         self._home = self._origin
         self._home_ned = np.array([start_ned[0], start_ned[1], 0.0])
         self._yaw = 0.0
+        self.ground_z = float(ground_z)
         self._yaw_rate = 0.0
         self._armable = bool(armable)
         self._rc = bool(rc)
@@ -1403,7 +1407,8 @@ class PX4StandIn:
 
     def _est(self) -> tuple[np.ndarray, np.ndarray]:
         """The "estimator": truth, replaced by external vision on the axes EKF2_EV_CTRL fuses (if fresh)."""
-        p, v = self._plant.p, self._plant.v
+        p, v = np.array(self._plant.p, dtype=float), self._plant.v
+        p[2] -= self.ground_z  # NED down: the estimate's height bias
         ev = self._ev
         ctrl = int(self._params["EKF2_EV_CTRL"])
         if ev is not None and ctrl and time.monotonic() - ev.t < 0.5:
@@ -1916,6 +1921,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gcs-port", type=int, default=None, help="default 14540+i")
     ap.add_argument("--home", type=_parse_home, default=_DEFAULT_HOME, help="LAT,LON,ALT of home / local origin")
     ap.add_argument("--start-ned", type=_parse_home, default=(0.0, 0.0, 0.0), help="N,E,D start position (m)")
+    ap.add_argument("--ground-z", type=float, default=0.0, metavar="M",
+                    help="ENU height the local estimate reads on the ground (SIH's GNSS EKF2: -0.3 to -0.8)")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="parameter override")
     ap.add_argument("--log-level", default="INFO")
     args = ap.parse_args(argv)
@@ -1925,7 +1932,8 @@ def main(argv: list[str] | None = None) -> int:
         name, _, value = kv.partition("=")
         overrides[name.strip()] = float(value)
     stand_in = PX4StandIn(args.instance, plant=args.plant, local_port=args.local_port, gcs_host=args.gcs_host,
-                          gcs_port=args.gcs_port, home=args.home, start_ned=args.start_ned, params=overrides)
+                          gcs_port=args.gcs_port, home=args.home, start_ned=args.start_ned, params=overrides,
+                          ground_z=args.ground_z)
     done = threading.Event()
 
     def _on_signal(signum, frame):  # noqa: ARG001

@@ -233,3 +233,21 @@ def test_switching_from_the_sim_vehicle_to_px4_is_the_vehicle_driver_line(standi
     finally:
         for p in px4:
             p.stop()
+
+
+def test_a_take_off_from_an_estimate_below_zero_is_no_geofence_breach(standins):
+    """PX4 SIH's GNSS-based EKF2 reads -0.3 to -0.8 m on the ground: the fence's z is judged from
+    the take-off ground, and its floor not at all while PX4's own take-off climbs."""
+    inst, (px4,) = standins(1, ground_z=-0.8)
+
+    async def go():
+        async with Fleet(px4_config(1, inst)) as f:
+            d = f.daemons[1]
+            await f.until(lambda: d.vehicle.state().connected and d.mocap.latest() is not None, 15, "connected")
+            assert d.mocap.latest().position[2] == pytest.approx(-0.8, abs=0.05)
+            await f.takeoff()
+            await asyncio.sleep(1.0)
+            assert d.sm.phase.name == "HOVER" and px4.mode == "AUTO_LOITER"
+            assert d.ground_z == pytest.approx(-0.8, abs=0.05)
+            assert not [t for t in d.sm.history if t.target.name in ("HOLD", "STANDDOWN")]
+    run(go())

@@ -1,0 +1,60 @@
+# Four PX4 SITL (SIH) instances flown as a mocap lab flies: `sim-harness sitl`.
+# The harness starts the instances, the router, `companion mocap-bridge` (source
+# px4-sitl: PX4's ground truth as MOCAP in one shared ENU frame) and the daemons,
+# which forward the poses to EKF2 as vision (GNSS off). The paper's G1..G4
+# switching topology and delays, on a 1 m circle at 0.5 rad/s.
+swarm: sitl4
+T: 0.05
+axes: 2
+gains: {k11: -1.0, k12: -1.5, k21: 0.2, k22: 0.4}   # k11 < 0 anchors the formation's centre
+
+agents:                  # spawn points (ENU, m): a line 1 m apart, 2 m south of the circle's centre
+  - {id: 1, name: uav1, initial: {p: [-1.5, -2.0], v: [0.0, 0.0]}}
+  - {id: 2, name: uav2, initial: {p: [-0.5, -2.0], v: [0.0, 0.0]}}
+  - {id: 3, name: uav3, initial: {p: [0.5, -2.0], v: [0.0, 0.0]}}
+  - {id: 4, name: uav4, initial: {p: [1.5, -2.0], v: [0.0, 0.0]}}
+
+formation:
+  type: circle
+  radius: 1.0
+  omega: 0.5
+  assign: auto           # slots by a minimum-cost assignment from where the agents hover: no crossings
+
+topology:
+  graphs:
+    G1: {edges: [[2, 1], [3, 2], [4, 3], [1, 4]]}
+    G2: {edges: [[1, 2], [2, 3], [3, 4]], undirected: true}
+    G3: {edges: [[2, 1], [3, 1], [4, 1]]}
+    G4: {edges: [[1, 2], [3, 4]], undirected: true}
+  schedule:
+    - {graph: G1, duration: 2.5}
+    - {graph: G2, duration: 2.5}
+    - {graph: G3, duration: 2.5}
+    - {graph: G4, duration: 2.5}
+  repeat: true
+
+delays:
+  tau_max: 3
+  symmetric: true
+  tau:
+    - [1, 2, 1]
+    - [2, 3, 1]
+    - [1, 3, 2]
+    - [3, 4, 2]
+    - [1, 4, 3]
+    - [2, 4, 3]
+
+safety:
+  max_velocity: 1.5
+  max_acceleration: 3.0
+  geofence: {min: [-5.0, -5.0, 0.0], max: [5.0, 5.0, 3.0]}
+  min_separation: 0.4
+
+vehicle:
+  takeoff_altitude: 1.2
+
+mocap:
+  driver: zenoh
+  rate_hz: 100
+
+logging: {level: info, record: true, record_dir: records}

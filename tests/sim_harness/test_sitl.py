@@ -1,0 +1,104 @@
+"""The real-PX4 tier's harness: its pure parts here, the flight itself when PX4_SITL is set."""
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.config import load_config
+from sim_harness import sitl
+from sim_harness.cli import main as harness_main
+
+ROOT = Path(__file__).resolve().parents[2]
+SITL_EXAMPLE = ROOT / "examples" / "sitl4_mocap.yaml"
+
+
+def test_px4_build_says_how_to_point_at_one(monkeypatch):
+    monkeypatch.delenv("PX4_SITL", raising=False)
+    with pytest.raises(sitl.SitlError, match="set PX4_SITL"):
+        sitl.px4_build(None)
+
+
+def test_px4_build_names_what_is_missing(tmp_path):
+    (tmp_path / "bin").mkdir()
+    with pytest.raises(sitl.SitlError, match="bin/px4 is missing"):
+        sitl.px4_build(tmp_path)
+
+
+def test_sitl_command_without_px4_is_one_clear_error(monkeypatch, capsys):
+    monkeypatch.delenv("PX4_SITL", raising=False)
+    assert harness_main(["sitl", "--config", str(SITL_EXAMPLE), "--out", "unused"]) == 2
+    err = capsys.readouterr().err
+    assert "PX4_SITL" in err and "Traceback" not in err
+
+
+def test_enu_to_geodetic_is_a_local_tangent_plane():
+    origin = (47.397742, 8.545594, 489.4)
+    lat, lon, alt = sitl.enu_to_geodetic([10.0, 20.0, 1.5], origin)
+    # 20 m north = 20 / R rad of latitude; 10 m east, scaled by cos(lat0)
+    assert lat - origin[0] == pytest.approx(math.degrees(20.0 / sitl.EARTH_RADIUS))
+    assert (lon - origin[1]) * math.cos(math.radians(origin[0])) == pytest.approx(
+        math.degrees(10.0 / sitl.EARTH_RADIUS))
+    assert alt == pytest.approx(490.9)
+
+
+def test_spawn_points_take_the_configs_initial_positions():
+    cfg = load_config(SITL_EXAMPLE)
+    pts = sitl.spawn_points(cfg)
+    assert pts.shape == (4, 3)
+    assert pts[:, :2].tolist() == [[-1.5, -2.0], [-0.5, -2.0], [0.5, -2.0], [1.5, -2.0]]
+    assert np.all(pts[:, 2] == 0.0)
+
+
+def test_hover_wander_is_the_rms_distance_from_the_mean():
+    t = np.linspace(0, 10, 1001)
+    p = np.zeros((t.size, 3))
+    p[:, 0] = 0.1 * np.sin(2 * np.pi * t)  # rms 0.1 / sqrt 2
+    assert sitl.hover_wander(t, p, 0.0, 10.0) == pytest.approx(0.1 / math.sqrt(2), rel=1e-2)
+    assert math.isnan(sitl.hover_wander(t, p, 20.0, 30.0))
+
+
+def test_formation_errors_of_a_truth_that_flies_h_exactly_are_zero():
+    cfg = load_config(SITL_EXAMPLE)
+    truth = sitl.Truth(cfg)
+    from companion.core.formation import sample
+    from companion.scenario import build
+
+    sc = build(cfg)
+    epoch = 1000.0
+    kappa = np.arange(0, 400)
+    h = sample(sc.formation, kappa, cfg.T, exact=False)
+    for m, a in enumerate(cfg.agents):
+        for n, kk in enumerate(kappa):
+            truth.samples[a.id].append((epoch + kk * cfg.T, *h.hp[n, m], 1.2))
+    tk, df, dfr, P, hp = sitl.formation_errors(cfg, truth, epoch, epoch + 19.0, list(range(cfg.n)))
+    inner = (tk > 1.0) & (tk < 18.0)
+    assert np.nanmax(df[inner]) < 0.02  # velocity by differences of the truth: small, not 0
+    assert np.nanmax(dfr[inner]) < 0.02
+    # the same truth scored against permuted slots is far off
+    _, df2, _, _, _ = sitl.formation_errors(cfg, truth, epoch, epoch + 19.0, [1, 0, 2, 3])
+    assert np.nanmin(df2[inner]) > 1.0
+
+
+def test_daemon_log_facts_reads_transitions_and_the_exit_line(tmp_path):
+    log = tmp_path / "agent1.log"
+    log.write_text("2026 INFO companion[1]: transition: BOOT -> CONNECTED: VehicleConnected in BOOT\n"
+                   'x INFO companion[1]: exit: {"ticks": 10, "compute_ms": {"p50": 0.4, "p99": 2.5}}\n')
+    facts = sitl.daemon_log_facts(log)
+    assert facts["transitions"] == ["BOOT -> CONNECTED: VehicleConnected in BOOT"]
+    assert facts["exit"]["compute_ms"]["p99"] == 2.5
+
+
+@pytest.mark.sitl
+@pytest.mark.skipif(not os.environ.get("PX4_SITL"), reason="PX4_SITL is not set: no PX4 SITL build to fly")
+def test_four_sih_instances_fly_the_mocap_path_mission(tmp_path):
+    """Take-off, 40 s of the paper's switching topology on a 1 m circle at 0.5 rad/s, land: every
+    drone, with EKF2 fusing the bridge's ground-truth poses, scored from PX4's ground truth."""
+    cfg = load_config(SITL_EXAMPLE)
+    s = sitl.run(cfg, tmp_path / "sitl", 40.0, make_figures=False)
+    assert s["ok"], json.dumps({k: s.get(k) for k in ("error", "failsafes", "exit_codes")})
+    assert all(w < 0.05 for w in s["hover_wander_rms_m"].values()), s["hover_wander_rms_m"]
+    assert s["Df"]["max"] < 1.0
