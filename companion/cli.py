@@ -102,7 +102,9 @@ def check_report(cfg) -> tuple[dict, list[str], bool]:
         lines.append(f"Algorithm 1 suggests k11 = {s.k11:g}, k12 = {s.k12:g}, k21 = {s.k21:g}, k22 = {s.k22:g} "
                      f"(Theorem 1 holds with d_max = {r.d_max:g}; numerically rho = "
                      f"{r.suggestion_numeric.rho_period:.6g})")
-    lines += [f"WARNING: {w}" for w in r.warnings]
+    entry, entry_warnings = entry_report(cfg, sc)
+    lines += entry
+    lines += [f"WARNING: {w}" for w in r.warnings + entry_warnings]
     if r.passed:
         verdict = ("PASS: Theorem 1 holds" if r.theorem1_holds and nv.stable else
                    "PASS: Theorem 1 does not apply, but the numerical check finds the system stable")
@@ -119,9 +121,35 @@ def check_report(cfg) -> tuple[dict, list[str], bool]:
         "numeric": {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in nv.as_dict().items()},
         "suggestion": None if r.suggestion is None else r.suggestion.__dict__,
         "reasons": r.reasons,
-        "warnings": r.warnings,
+        "warnings": r.warnings + entry_warnings,
     }
     return data, lines, r.passed
+
+
+def entry_report(cfg, sc) -> tuple[list[str], list[str]]:
+    """With agents[].initial: the straight-line way in to the slots, in id order and with
+    formation.assign: auto (text lines, warnings)."""
+    from .ctl import plan_entry
+
+    if all(a.initial is None for a in cfg.agents):
+        return [], []
+    start = {i + 1: sc.p0[i] for i in range(cfg.n)}
+    plans = {mode: plan_entry(cfg.model_copy(update={"formation": cfg.formation.model_copy(update={"assign": mode})}),
+                              start) for mode in ("none", "auto")}
+    lines = ["Entry from agents[].initial to the slots at the formation's start (straight lines, all arriving "
+             "together):",
+             f"  in id order (formation.assign: none): {plans['none'].describe()}",
+             f"  formation.assign: auto: {plans['auto'].describe()}"]
+    used, sep = plans[cfg.formation.assign], cfg.safety.min_separation
+    warnings = []
+    if used.clearance.distance < sep:
+        c = used.clearance
+        warnings.append(f"the way in from agents[].initial (formation.assign: {cfg.formation.assign}) brings agents "
+                        f"{c.i + 1} and {c.j + 1} within {c.distance:.2f} m < safety.min_separation = {sep:g} m; "
+                        f"'companion ctl start' would refuse it"
+                        + (f" (formation.assign: auto keeps {plans['auto'].clearance.distance:.2f} m)"
+                           if cfg.formation.assign == "none" else ""))
+    return lines, warnings
 
 
 def cmd_check(args) -> int:
@@ -185,7 +213,9 @@ def build_parser() -> argparse.ArgumentParser:
     ct.add_argument("--connect", action="append", metavar="ENDPOINT", help="zenoh endpoint (overrides the config)")
     ct.add_argument("--altitude", type=float, help="takeoff height, m (default vehicle.takeoff_altitude)")
     ct.add_argument("--lead", type=float, default=3.0, help="start/formation: seconds ahead (default 3)")
-    ct.add_argument("--wait", type=float, default=2.0, help="status: seconds to listen")
+    ct.add_argument("--wait", type=float, default=2.0, help="status, start: seconds to listen to the agents")
+    ct.add_argument("--force", action="store_true",
+                    help="start: even when the way in comes closer than safety.min_separation or an agent is not heard")
     ct.add_argument("--duration", type=float, help="monitor: stop after S seconds")
     ct.set_defaults(func=cmd_ctl)
     pl = sub.add_parser("plot", help="the paper's figures from flight records")

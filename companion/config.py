@@ -101,6 +101,13 @@ class _FormationBase(Strict):
         description="exact: h_v(k) = (h_p(k+1) - h_p(k)) / T so (10) holds exactly; "
                     "literal: h_v = analytic derivative, as the paper writes it (breaks (10))",
     )
+    assign: Literal["none", "auto"] = Field(
+        "none",
+        description="none: agent i takes slot i (the paper's order); auto: at START the ground assigns the slots by "
+                    "minimum sum of squared distances from where the agents hover to the slots at the formation's "
+                    "start, so that the way in does not cross (docs/daemon.md); the whole formation only, not a "
+                    "sequence step",
+    )
 
 
 class CircleFormation(_FormationBase):
@@ -423,6 +430,9 @@ def _check_formation(f, n: int, d: int, path: tuple) -> list[tuple[tuple, str]]:
                 errs.append((path + ("steps", m + 1, "start"), "start times must increase"))
         for m, st in enumerate(f.steps):
             errs += _check_formation(st.shape, n, d, path + ("steps", m, "shape"))
+            if st.shape.assign != "none":
+                errs.append((path + ("steps", m, "shape", "assign"),
+                             "assign belongs to the whole formation (formation.assign), not to a step"))
         return errs
     if isinstance(f, CircleFormation) and f.phases is not None and len(f.phases) != n:
         errs.append((path + ("phases",), f"expected {n} phases (one per agent), got {len(f.phases)}"))

@@ -3,8 +3,14 @@
 Commands go out as CMD messages on <prefix>/cmd with sender id 0 (the ground
 station; daemons ignore commands from anyone else). ``start`` sends a common
 epoch, a tick boundary ``--lead`` seconds ahead, so that every agent's
-formation starts at the same sample. ``status`` prints one table of what the
-agents publish; ``monitor`` keeps it live (modes, delays per edge, Df).
+formation starts at the same sample. Before it, ``start`` listens to the
+agents' STATE and plans the way in (:func:`plan_entry`): with
+``formation.assign: auto`` it assigns the slots (sent as ``assign=...`` in the
+START, so that every daemon uses the same), and it refuses to start when the
+straight-line paths from where the agents hover to their slots come closer
+than ``safety.min_separation`` (unless ``--force``). ``status`` prints one
+table of what the agents publish; ``monitor`` keeps it live (modes, delays
+per edge, Df).
 """
 
 from __future__ import annotations
@@ -13,11 +19,14 @@ import asyncio
 import math
 import sys
 import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from . import keys, wire
 from .config import SwarmConfig
+from .core.assignment import Clearance, assign_slots, entry_clearance
 from .core.formation import sample
 from .scenario import build
 
@@ -48,6 +57,55 @@ def _transport(cfg: SwarmConfig, connect: list[str] | None):
     if connect:
         tc = tc.model_copy(update={"connect": connect, "listen": []})
     return ZenohTransport(tc)
+
+
+@dataclass(frozen=True)
+class EntryPlan:
+    """How the agents enter the formation at START: ``slots`` (1-based slot of agent
+    i at index i - 1; None: agent i takes slot i, no payload) and the straight-line
+    ``clearance`` of the way in (its ``i``, ``j`` are 0-based agent indices)."""
+
+    slots: tuple[int, ...] | None
+    clearance: Clearance
+
+    @property
+    def payload(self) -> str:
+        return "" if self.slots is None else wire.format_assignment(self.slots)
+
+    def describe(self) -> str:
+        c = self.clearance
+        text = "" if self.slots is None else "slots " + ", ".join(
+            f"{i}->{s}" for i, s in enumerate(self.slots, 1)) + "; "
+        if math.isinf(c.distance):
+            return text + "no pair to check"
+        return text + f"entry clearance {c.distance:.2f} m (agents {c.i + 1} and {c.j + 1}, {c.s:.0%} of the way in)"
+
+
+def plan_entry(cfg: SwarmConfig, positions: Mapping[int, Sequence[float]], target: int = 0) -> EntryPlan:
+    """Slots and the straight-line clearance from ``positions`` (agent id -> where it
+    hovers, ENU) to the slots' positions at the formation's sample kappa = 0.
+
+    With k11 = 0 the formation's centre is free, so the slots are taken about the
+    agents' own centroid. With ``target`` only that agent moves. Raises ValueError
+    (a message for the operator) when an agent's position is missing."""
+    n, d = cfg.n, cfg.axes
+    missing = [a.id for a in cfg.agents if a.id not in positions]
+    if missing:
+        raise ValueError(f"agent{'s' * (len(missing) > 1)} {', '.join(map(str, missing))} not heard: every "
+                         "position is needed to plan the way in")
+    p = np.array([np.asarray(positions[i], dtype=float)[:d] for i in range(1, n + 1)])
+    sc = build(cfg)
+    slots = sample(sc.formation, [0], cfg.T, exact=sc.exact).hp[0]
+    auto = cfg.formation.assign == "auto"
+    if auto and target:
+        raise ValueError("formation.assign: auto assigns the slots of the whole swarm: start it without --target")
+    perm = assign_slots(p, slots) if auto else np.arange(n)
+    goal = slots[perm]
+    if target:
+        goal = np.where(np.arange(n)[:, None] == target - 1, goal, p)  # the others stay where they are
+    elif cfg.gains.k11 == 0:
+        goal = goal + (p.mean(axis=0) - goal.mean(axis=0))
+    return EntryPlan(tuple(int(s) + 1 for s in perm) if auto else None, entry_clearance(p, goal))
 
 
 def start_epoch(T: float, lead: float, now: float) -> float:
@@ -81,6 +139,7 @@ class SwarmView:
         self.states: dict[int, tuple[wire.State, float]] = {}
         self.health: dict[int, tuple[wire.Health, float]] = {}
         self.k0: int | None = None
+        self.sigma = np.arange(cfg.n)  # the slot of each agent (0-based), from the START heard
         self.drops = wire.DropCounter()
 
     def on_state(self, key, payload, recv):
@@ -99,6 +158,8 @@ class SwarmView:
         msg, _ = wire.safe_decode(wire.Kind.CMD, payload, now=recv)
         if msg is not None and msg.command == wire.Command.START and msg.epoch is not None:
             self.k0 = math.floor(msg.epoch / self.cfg.T + 1e-9)
+            slots = msg.assignment
+            self.sigma = np.arange(self.cfg.n) if slots is None or len(slots) != self.cfg.n else np.array(slots) - 1
 
     def formation_error(self) -> float | None:
         """Df over the agents' newest states (each at its own sample), when the start is known."""
@@ -110,7 +171,8 @@ class SwarmView:
             if s.mode != wire.FlightMode.FORMATION:
                 return None
             h = sample(self.sc.formation, [max(s.k - self.k0, 0)], self.cfg.T, exact=self.sc.exact)
-            e = np.concatenate([np.array(s.position[:d]) - h.hp[0, j - 1], np.array(s.velocity[:d]) - h.hv[0, j - 1]])
+            m = self.sigma[j - 1]
+            e = np.concatenate([np.array(s.position[:d]) - h.hp[0, m], np.array(s.velocity[:d]) - h.hv[0, m]])
             total += float(e @ e)
         return math.sqrt(total)
 
@@ -164,6 +226,32 @@ async def watch(cfg: SwarmConfig, seconds: float | None, connect=None, live: boo
     return view
 
 
+def _start_plan(args, cfg: SwarmConfig, connect) -> EntryPlan | None | int:
+    """Listen to the agents and plan the way in; an exit status when the start is refused."""
+    force = getattr(args, "force", False)
+    view = asyncio.run(watch(cfg, args.wait, connect))
+    try:
+        plan = plan_entry(cfg, {j: s.position for j, (s, _) in view.states.items()}, args.target)
+    except ValueError as exc:
+        if not force:
+            print(f"companion: start refused: {exc} (--force starts without the check)", file=sys.stderr)
+            return 1
+        print(f"companion: warning: {exc}; starting anyway (--force), agent i takes slot i", file=sys.stderr)
+        return None
+    c, sep = plan.clearance, cfg.safety.min_separation
+    if c.distance < sep:
+        how = ("even with formation.assign: auto" if plan.slots is not None else
+               "set formation.assign: auto to let the ground assign the slots")
+        msg = (f"flying straight in from where they hover to their slots, agents {c.i + 1} and {c.j + 1} come "
+               f"within {c.distance:.2f} m of each other ({c.s:.0%} of the way in), closer than "
+               f"safety.min_separation = {sep:g} m; {how}, or move them")
+        if not force:
+            print(f"companion: start refused: {msg} (--force starts anyway)", file=sys.stderr)
+            return 1
+        print(f"companion: warning: {msg}; starting anyway (--force)", file=sys.stderr)
+    return plan
+
+
 def main(args, cfg: SwarmConfig) -> int:
     from rich.console import Console
 
@@ -174,10 +262,14 @@ def main(args, cfg: SwarmConfig) -> int:
             asyncio.run(send(cfg, C.TAKEOFF, target=args.target, arg=args.altitude or cfg.vehicle.takeoff_altitude,
                              connect=connect))
         elif args.action == "start":
+            plan = _start_plan(args, cfg, connect)
+            if isinstance(plan, int):
+                return plan
             epoch = start_epoch(cfg.T, args.lead, time.time())
-            asyncio.run(send(cfg, C.START, target=args.target, epoch=epoch, connect=connect))
+            asyncio.run(send(cfg, C.START, target=args.target, epoch=epoch, connect=connect,
+                             payload=plan.payload if plan is not None else ""))
             print(f"start: formation epoch {epoch:.3f} (in {epoch - time.time():.1f} s), "
-                  f"sample k0 = {math.floor(epoch / cfg.T + 1e-9)}")
+                  f"sample k0 = {math.floor(epoch / cfg.T + 1e-9)}" + (f"; {plan.describe()}" if plan else ""))
         elif args.action in ("land", "hold", "kill"):
             asyncio.run(send(cfg, {"land": C.LAND, "hold": C.HOLD, "kill": C.KILL}[args.action], target=args.target,
                              connect=connect))

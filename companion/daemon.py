@@ -133,6 +133,10 @@ class Daemon:
         self.gather = 0.2 * cfg.T if gather is None else gather
         self.formation: Formation = self.sc.formation
         self.k0: int | None = None  # sample at which the formation starts (from START)
+        # formation slot of each agent (0-based; START's assign=, else agent i takes slot i): h_i := h_sigma(i)
+        self.sigma = np.arange(cfg.n)
+        self.slot = self.i  # = sigma[i]: this agent's row of h
+        self._start_sigma = self.sigma  # from the START being handled
         self.drops = wire.DropCounter()
         self.seq = wire.SeqCounter()
         self.neighbours = NeighbourTable(agent_id, cfg.T, cfg.delays.tau_max, cfg.safety.neighbour_timeout)
@@ -277,6 +281,10 @@ class Daemon:
     def _on_cmd(self, key: str, payload: bytes, recv_time: float) -> None:
         msg, reason = wire.safe_decode(wire.Kind.CMD, payload, now=recv_time, drops=self.drops)
         if msg is None:
+            try:  # say what was wrong, e.g. a START whose assign= is not a permutation
+                wire.decode(wire.Kind.CMD, payload, now=recv_time)
+            except Exception as exc:  # noqa: BLE001
+                reason = str(exc)
             log.warning("command dropped: %s", reason)
             return
         if msg.sender != GROUND_ID:
@@ -292,7 +300,15 @@ class Daemon:
                 self.ground_z = self._ground_level()
             self._post(S.CmdTakeoff(self.altitude), "ground: takeoff")
         elif msg.command == C.START:
-            self._post(S.CmdStart(msg.epoch), f"ground: start at {msg.epoch:.3f}")
+            slots = msg.assignment
+            if slots is not None and len(slots) != self.cfg.n:
+                log.warning("START rejected: %s assigns %d slots, the swarm has %d agents", msg.payload, len(slots),
+                            self.cfg.n)
+                self.drops.record("bad_assignment")
+                return
+            self._start_sigma = np.arange(self.cfg.n) if slots is None else np.array(slots) - 1
+            self._post(S.CmdStart(msg.epoch), f"ground: start at {msg.epoch:.3f}"
+                       + (f", slot {self._start_sigma[self.i] + 1} ({msg.payload})" if slots else ""))
         elif msg.command == C.LAND:
             self._post(S.CmdLand(), "ground: land")
         elif msg.command == C.HOLD:
@@ -359,6 +375,7 @@ class Daemon:
             return
         if isinstance(event, S.CmdStart):
             self.k0 = self.clock.k_of(event.epoch)
+            self.sigma, self.slot = self._start_sigma, int(self._start_sigma[self.i])
         self._apply(tr, detail)
 
     def _apply(self, tr, detail: str = "") -> None:
@@ -569,7 +586,7 @@ class Daemon:
         d = self.dim
         kappa = k - self.k0
         hp, hv, ha = self._h(kappa)
-        eps_i = np.stack([p3[:d] - hp[self.i], v3[:d] - hv[self.i]])
+        eps_i = np.stack([p3[:d] - hp[self.slot], v3[:d] - hv[self.slot]])
         edges = self.neighbours.edges(k, self._in_neighbours(kappa), now)
         used = [e for e in edges if e.used]
         eps_n, a = [], []
@@ -581,10 +598,11 @@ class Daemon:
                             p=e.sample.p, v=e.sample.v)
             if e.used:
                 hpj, hvj, _ = self._h(e.sample.k - self.k0)  # h_j at the sender's own sample
-                eps_n.append(np.stack([e.sample.p[:d] - hpj[e.j - 1], e.sample.v[:d] - hvj[e.j - 1]]))
+                m = self.sigma[e.j - 1]  # the neighbour's slot
+                eps_n.append(np.stack([e.sample.p[:d] - hpj[m], e.sample.v[:d] - hvj[m]]))
                 a.append(e.a)
             nb_info.append(info)
-        u = agent_input(eps_i, ha[self.i], np.array(eps_n).reshape(len(used), 2, d), np.array(a), self.sc.gains)
+        u = agent_input(eps_i, ha[self.slot], np.array(eps_n).reshape(len(used), 2, d), np.array(a), self.sc.gains)
         self._last_u = u
         v_sp = np.zeros(3)
         a_sp = np.zeros(3)
@@ -599,7 +617,8 @@ class Daemon:
         close = [(j, dist) for j, dist in self.separation.check(p3[:d], positions) if j in self._sep_armed]
         if close:
             self._post(S.SeparationViolation(), ", ".join(f"agent {j} at {dist:.2f} m" for j, dist in close))
-        info = {"h": {"p": hp[self.i], "v": hv[self.i], "a": ha[self.i]}, "eps": {"p": eps_i[0], "v": eps_i[1]},
+        info = {"h": {"p": hp[self.slot], "v": hv[self.slot], "a": ha[self.slot]}, "slot": self.slot + 1,
+                "eps": {"p": eps_i[0], "v": eps_i[1]},
                 "u": u, "neighbours": nb_info, "Df_local": float(np.linalg.norm(eps_i)), "kappa": kappa}
         return (v_sp, a_sp), info
 

@@ -72,6 +72,8 @@ __all__ = [
     "VERSION",
     "WireError",
     "decode",
+    "format_assignment",
+    "parse_assignment",
     "safe_decode",
     "seq_newer",
 ]
@@ -356,6 +358,36 @@ def _enum(name: str, enum: type[IntEnum], x: Any) -> None:
         raise WireError("range", f"{name}={x!r} is not a known {enum.__name__}")
 
 
+#: START's optional payload: each agent's formation slot, ``assign=s_1,s_2,...,s_N`` (1-based, agent i takes
+#: slot s_i; a permutation of 1..N). Empty: agent i takes slot i.
+ASSIGN_PREFIX: Final = "assign="
+
+
+def parse_assignment(text: str) -> tuple[int, ...] | None:
+    """A START payload -> the slot of each agent (1-based, agent i's at index i - 1), None when empty.
+
+    Raises WireError('range') unless it is exactly ``assign=`` and a comma-separated
+    permutation of 1..N (no spaces); whether N is the swarm's size is the receiver's check."""
+    if text == "":
+        return None
+    if not text.startswith(ASSIGN_PREFIX):
+        raise WireError("range", f"CMD.payload of START must be empty or {ASSIGN_PREFIX}s1,...,sN, got {text[:40]!r}")
+    parts = text[len(ASSIGN_PREFIX):].split(",")
+    if not all(p.isascii() and p.isdigit() and len(p) <= 5 for p in parts):
+        raise WireError("range", f"CMD.payload {text[:40]!r}: the slots must be comma-separated whole numbers")
+    slots = tuple(int(p) for p in parts)
+    if sorted(slots) != list(range(1, len(slots) + 1)):
+        raise WireError("range", f"CMD.payload {text[:40]!r}: the slots are not a permutation of 1..{len(slots)}")
+    return slots
+
+
+def format_assignment(slots) -> str:
+    """The START payload for 1-based ``slots`` (agent i takes slots[i - 1]); validated."""
+    text = ASSIGN_PREFIX + ",".join(str(int(s)) for s in slots)
+    parse_assignment(text)
+    return text
+
+
 def _flags(name: str, x: Any) -> None:
     v = _int(name, x, 0, _U16_MAX)
     if v & ~_HEALTH_FLAGS_KNOWN:
@@ -520,7 +552,8 @@ class Cmd(_Base):
     start time, required for START and ``None`` (NaN on the wire) otherwise.
     ``arg`` is a command argument (TAKEOFF: height in metres, > 0). ``payload``
     is UTF-8 text of at most 1024 encoded bytes (SET_FORMATION: a formation
-    name or a YAML snippet; required non-empty for SET_FORMATION).
+    name or a YAML snippet; required non-empty for SET_FORMATION; START: empty or
+    ``assign=s_1,...,s_N``, see :func:`parse_assignment`).
     """
 
     KIND: ClassVar[Kind] = Kind.CMD
@@ -539,6 +572,11 @@ class Cmd(_Base):
     def addressed_to(self, agent_id: int) -> bool:
         """True when this command is for ``agent_id`` (or for everyone)."""
         return self.target == 0 or self.target == agent_id
+
+    @property
+    def assignment(self) -> tuple[int, ...] | None:
+        """START: the slot of each agent (1-based, agent i's at index i - 1), None without one."""
+        return parse_assignment(self.payload) if self.command == Command.START else None
 
     def _payload_bytes(self) -> bytes:
         if not isinstance(self.payload, str):
@@ -567,6 +605,8 @@ class Cmd(_Base):
             raise WireError("range", f"CMD.payload is {len(raw)} bytes, max {CMD_PAYLOAD_MAX}")
         if self.command == Command.SET_FORMATION and not raw:
             raise WireError("range", "CMD.payload must name a formation for SET_FORMATION")
+        if self.command == Command.START:
+            parse_assignment(self.payload)
 
     def _body(self) -> bytes:
         raw = self._payload_bytes()

@@ -27,7 +27,7 @@ import yaml
 
 from companion import wire
 from companion.config import SwarmConfig
-from companion.ctl import SwarmView, send, start_epoch, watch
+from companion.ctl import SwarmView, plan_entry, send, start_epoch, watch
 
 
 def free_port() -> int:
@@ -185,9 +185,10 @@ async def to_formation(swarm: Swarm, *, lead: float = 2.0, timeout: float = 60.0
     F = wire.FlightMode
     await swarm.wait_for(lambda v: len(v.states) == v.cfg.n, timeout)
     await swarm.command(wire.Command.TAKEOFF, arg=altitude or swarm.cfg.vehicle.takeoff_altitude)
-    await swarm.wait_for(in_mode(F.HOVER), timeout)
+    view = await swarm.wait_for(in_mode(F.HOVER), timeout)
+    plan = plan_entry(swarm.load(), {j: s.position for j, (s, _) in view.states.items()})  # formation.assign
     epoch = start_epoch(swarm.cfg.T, lead, time.time())
-    await swarm.command(wire.Command.START, epoch=epoch)
+    await swarm.command(wire.Command.START, epoch=epoch, payload=plan.payload)
     await swarm.wait_for(in_mode(F.FORMATION), timeout)
     return epoch
 

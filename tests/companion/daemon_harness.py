@@ -93,9 +93,9 @@ class Fleet:
         self.cmd(wire.Command.TAKEOFF, arg=self.cfg.vehicle.takeoff_altitude)
         await self.until_phase("HOVER", 10)
 
-    async def start(self, lead: float = 0.5) -> float:
+    async def start(self, lead: float = 0.5, payload: str = "") -> float:
         epoch = start_epoch(self.cfg.T, lead, time.time())
-        self.cmd(wire.Command.START, epoch=epoch)
+        self.cmd(wire.Command.START, epoch=epoch, payload=payload)
         await self.until_phase("FORMATION", 5)
         await asyncio.sleep(max(0.0, epoch - time.time()))
         return epoch
@@ -117,7 +117,8 @@ class Fleet:
             p = pose.position if pose is not None else st.position
             v = pose.velocity if pose is not None and pose.velocity is not None else st.velocity
             dim = self.cfg.axes
-            total += float(np.sum((p[:dim] - h.hp[0, i - 1]) ** 2) + np.sum((v[:dim] - h.hv[0, i - 1]) ** 2))
+            m = d.slot  # its formation slot (i - 1 unless START assigned slots)
+            total += float(np.sum((p[:dim] - h.hp[0, m]) ** 2) + np.sum((v[:dim] - h.hv[0, m]) ** 2))
         return total ** 0.5
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+import pytest
 from rich.console import Console
 
 from companion import wire
@@ -45,3 +46,27 @@ def test_every_phase_has_a_label_and_failsafes_are_marked():
     assert set(MODE_LABELS) == set(wire.FlightMode)
     assert mode_label(wire.FlightMode.HOLD, markup=True) == "[bold red]hold (failsafe)[/bold red]"
     assert mode_label(wire.FlightMode.HOVER, markup=True) == "hover"
+
+
+def test_the_ground_computes_df_against_the_slots_the_start_assigned():
+    import numpy as np
+
+    from companion.core.formation import sample
+    from companion.ctl import start_epoch
+
+    cfg = make_config()
+    view = SwarmView(cfg)
+    epoch = start_epoch(cfg.T, 0.0, time.time() - 1.0)
+    start = wire.Cmd(sender=0, seq=0, send_time=time.time(), command=wire.Command.START, epoch=epoch,
+                     payload="assign=2,1,4,3")
+    view.on_cmd("x/cmd", start.encode(), time.time())
+    assert list(view.sigma) == [1, 0, 3, 2]
+    k = view.k0 + 5
+    h = sample(view.sc.formation, [5], cfg.T).hp[0]
+    for agent, slot in zip((1, 2, 3, 4), view.sigma):  # every agent exactly on its assigned slot
+        now = time.time()
+        view.states[agent] = (wire.State(sender=agent, seq=0, send_time=now, k=k, meas_time=now, dim=2,
+                                         position=(*h[slot], 0.0), velocity=(0.0, 0.0, 0.0),
+                                         mode=wire.FlightMode.FORMATION), now)
+    hv = sample(view.sc.formation, [5], cfg.T).hv[0]
+    assert view.formation_error() == pytest.approx(float(np.sqrt((hv ** 2).sum())), abs=1e-9)  # velocity part only

@@ -729,6 +729,9 @@ def cmds(draw):
     arg = draw(st.floats(1e-3, 1.0e4)) if command == Command.TAKEOFF else draw(st.floats(-1e4, 1e4))
     min_size = 1 if command == Command.SET_FORMATION else 0
     payload = draw(st.text(min_size=min_size, max_size=200))
+    if command == Command.START:  # empty, or a slot assignment (a permutation of 1..N)
+        slots = draw(st.integers(1, 40).flatmap(lambda n: st.permutations(range(1, n + 1))))
+        payload = draw(st.sampled_from(["", wire.format_assignment(slots)]))
     return Cmd(sender=draw(sender_ids), seq=draw(seqs), send_time=draw(times), command=command,
                target=draw(sender_ids), epoch=epoch, arg=arg, payload=payload)
 
@@ -819,3 +822,48 @@ def test_each_airborne_phase_has_its_own_wire_mode():
     for mode in (FlightMode.HOVER, FlightMode.FAILSAFE_LAND, FlightMode.STANDDOWN):  # one byte, round trip
         assert decode(State, make_state(mode=mode).encode()).mode is mode
     assert [int(m) for m in FlightMode][:9] == list(range(9))  # the values before them did not move
+
+
+# --------------------------------------------------------------------------
+# START's slot assignment payload
+# --------------------------------------------------------------------------
+
+
+def make_start(payload: str = "") -> Cmd:
+    return Cmd(sender=0, seq=3, send_time=NOW, command=Command.START, epoch=NOW + 3.0, payload=payload)
+
+
+def raw_start(payload: bytes) -> bytes:
+    """A START frame carrying any payload bytes (encode() would refuse a bad one)."""
+    body = wire.CMD_BODY.pack(int(Command.START), 0, NOW + 3.0, 0.0, len(payload)) + payload
+    return wire.HEADER.pack(wire.MAGIC, wire.VERSION, int(Kind.CMD), 0, 3, NOW) + body
+
+
+def test_start_carries_a_slot_assignment():
+    msg = decode(Cmd, make_start("assign=2,1,4,3").encode())
+    assert msg.assignment == (2, 1, 4, 3) and msg.payload == "assign=2,1,4,3"
+    assert decode(Cmd, make_start().encode()).assignment is None  # no payload: agent i takes slot i
+    assert wire.parse_assignment(wire.format_assignment([3, 1, 2])) == (3, 1, 2)
+    assert make_cmd(payload="assign=1,1").assignment is None  # only START's payload is an assignment
+    assert raw_start(b"assign=2,1,4,3") == make_start("assign=2,1,4,3").encode()
+
+
+@pytest.mark.parametrize("payload", ["assign=1,1,3", "assign=0,1,2", "assign=2,3", "assign=1,x,3", "assign=",
+                                     "assign=1,,2", "assign= 1,2", "assign=1,2,", "slots=1,2", "hello",
+                                     "assign=１,2", "assign=1,2,3,400000"])
+def test_a_start_whose_payload_is_not_a_permutation_is_rejected(payload):
+    assert reason_of(raw_start(payload.encode())) == "range"
+    with pytest.raises(WireError, match="CMD.payload"):
+        make_start(payload).encode()  # and the ground cannot send one
+    msg, reason = safe_decode(Kind.CMD, raw_start(payload.encode()))
+    assert msg is None and reason == "range"
+    with pytest.raises(WireError):
+        wire.parse_assignment(payload)
+
+
+def test_the_largest_assignment_that_fits_the_payload():
+    text = wire.format_assignment(range(1, 282))
+    assert len(text.encode()) <= wire.CMD_PAYLOAD_MAX
+    decode(Cmd, make_start(text).encode())
+    with pytest.raises(WireError, match="bytes"):
+        make_start(wire.format_assignment(range(1, 283))).encode()
