@@ -41,6 +41,15 @@ async def zenoh_pair():
     return a, b
 
 
+async def memory_pair():
+    """A memory bus with two started transports: "a" (the server's) and "b" (the client's)."""
+    bus = MemoryBus()
+    a, b = bus.transport("a"), bus.transport("b")
+    await a.start()
+    await b.start()
+    return bus, a, b
+
+
 async def poll_until_answered(client: ClockSync, peer: int, timeout: float = 5.0):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -129,10 +138,7 @@ def test_shifted_server_clock_is_measured_and_warned(caplog):
 
 def test_symmetric_delay_gives_zero_offset_and_the_round_trip():
     async def main():
-        bus = MemoryBus()
-        a, b = bus.transport("a"), bus.transport("b")
-        await a.start()
-        await b.start()
+        bus, a, b = await memory_pair()
         bus.set_link("a", "b", delay=0.01, symmetric=True)
         ClockSync().serve(a, P, 1)
         client = ClockSync(b, P, 2)
@@ -147,10 +153,7 @@ def test_symmetric_delay_gives_zero_offset_and_the_round_trip():
 
 def test_lowest_delay_sample_of_the_last_window_wins():
     async def main():
-        bus = MemoryBus()
-        a, b = bus.transport("a"), bus.transport("b")
-        await a.start()
-        await b.start()
+        bus, a, b = await memory_pair()
         ClockSync().serve(a, P, 1)
         client = ClockSync(b, P, 2, window=8)
         await client.poll(1)  # fast sample (no delay): becomes the estimate
@@ -171,10 +174,7 @@ def test_warning_once_until_recovered(caplog):
     caplog.set_level(logging.INFO, logger="companion.timesync")
 
     async def main():
-        bus = MemoryBus()
-        a, b = bus.transport("a"), bus.transport("b")
-        await a.start()
-        await b.start()
+        bus, a, b = await memory_pair()
         shift = [0.5]
         ClockSync(clock=lambda: time.time() + shift[0]).serve(a, P, 1)
         client = ClockSync(b, P, 2, warn_offset=0.05, window=2)
@@ -197,10 +197,7 @@ def test_warning_once_until_recovered(caplog):
 
 def test_malformed_and_mismatched_replies_are_counted_not_raised():
     async def main():
-        bus = MemoryBus()
-        a, b = bus.transport("a"), bus.transport("b")
-        await a.start()
-        await b.start()
+        bus, a, b = await memory_pair()
         now = time.time()
         good_but_stale = wire.TimeSyncResponse(sender=4, seq=0, send_time=now, peer=2, t0=now - 100,
                                                t1=now, t2=now).encode()
@@ -300,19 +297,22 @@ def test_a_shared_clock_under_load_is_never_warned_about(caplog):
     run(main())
 
 
+async def loaded_link(reply_delay: float, server_ahead: float = 0.0) -> ClockSync:
+    """A client (agent 2) of agent 1 whose replies take ``reply_delay`` s (one leg only);
+    agent 1's clock is ``server_ahead`` s ahead."""
+    bus, a, b = await memory_pair()
+    bus.set_link("a", "b", delay=reply_delay)  # server -> client only
+    ClockSync(clock=lambda: time.time() + server_ahead).serve(a, P, 1)
+    return ClockSync(b, P, 2, warn_offset=0.01)
+
+
 def test_an_offset_within_the_samples_own_uncertainty_is_not_skew(caplog):
     """A 40 ms reply-leg delay (below the 50 ms round-trip bound) makes a shared clock look
     20 ms behind: more than the 10 ms bound, but within 10 ms + delay / 2. No warning."""
     caplog.set_level(logging.INFO, logger="companion.timesync")
 
     async def main():
-        bus = MemoryBus()
-        a, b = bus.transport("a"), bus.transport("b")
-        await a.start()
-        await b.start()
-        bus.set_link("a", "b", delay=0.04)  # server -> client only
-        ClockSync().serve(a, P, 1)
-        client = ClockSync(b, P, 2, warn_offset=0.01)
+        client = await loaded_link(reply_delay=0.04)
         for _ in range(4):
             offset, delay = await client.poll(1)
             assert offset == pytest.approx(-0.02, abs=0.004) and delay == pytest.approx(0.04, abs=0.008)
@@ -326,13 +326,7 @@ def test_a_skewed_clock_still_warns_under_the_same_load(caplog):
     caplog.set_level(logging.INFO, logger="companion.timesync")
 
     async def main():
-        bus = MemoryBus()
-        a, b = bus.transport("a"), bus.transport("b")
-        await a.start()
-        await b.start()
-        bus.set_link("a", "b", delay=0.04)
-        ClockSync(clock=lambda: time.time() + 0.3).serve(a, P, 1)
-        client = ClockSync(b, P, 2, warn_offset=0.01)
+        client = await loaded_link(reply_delay=0.04, server_ahead=0.3)
         for _ in range(3):
             await client.poll(1)
         w = warnings_for(caplog, 1)
@@ -343,10 +337,7 @@ def test_a_skewed_clock_still_warns_under_the_same_load(caplog):
 
 def test_rejected_samples_never_displace_the_estimate():
     async def main():
-        bus = MemoryBus()
-        a, b = bus.transport("a"), bus.transport("b")
-        await a.start()
-        await b.start()
+        bus, a, b = await memory_pair()
         ClockSync().serve(a, P, 1)
         client = ClockSync(b, P, 2, window=2, max_round_trip=0.05)
         await client.poll(1)
