@@ -6,6 +6,7 @@
     companion config schema              print the swarm.yaml JSON Schema
     companion config check FILE          validate a swarm.yaml (exit 0 ok, 2 bad)
     companion check --config FILE        Theorem 1, (10) and the numerical verdict (exit 0 pass, 1 fail)
+    companion mocap-bridge --config FILE the ground's mocap bridge: poses -> MOCAP on <prefix>/mocap/<id>
 
 Exit status 2 means the input (arguments or config) is unusable; the error
 names the file, line and key.
@@ -193,6 +194,18 @@ def cmd_ctl(args) -> int:
         return _err(str(exc))
 
 
+def cmd_mocap_bridge(args) -> int:
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        return _err(exc.first())
+    if args.duration is not None and not args.duration > 0:
+        return _err(f"--duration {args.duration:g}: expected a positive number of seconds")
+    from .mocap.bridge import run_bridge
+
+    return run_bridge(cfg, source=args.source, duration=args.duration, connect=args.connect, stats_path=args.stats)
+
+
 def cmd_plot(args) -> int:
     from .plot import main as plot_main
 
@@ -232,6 +245,13 @@ def build_parser() -> argparse.ArgumentParser:
     ck.add_argument("--config", required=True, metavar="FILE")
     ck.add_argument("--json", action="store_true", help="machine-readable output")
     ck.set_defaults(func=cmd_check)
+    mb = sub.add_parser("mocap-bridge", help="ground station: publish mocap poses as MOCAP messages over zenoh")
+    mb.add_argument("--config", required=True, metavar="FILE")
+    mb.add_argument("--source", choices=["motioncapture", "px4-sitl"], help="override mocap.bridge.source")
+    mb.add_argument("--connect", action="append", metavar="ENDPOINT", help="zenoh endpoint (overrides the config)")
+    mb.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGTERM)")
+    mb.add_argument("--stats", metavar="FILE", help="write the exit statistics as JSON")
+    mb.set_defaults(func=cmd_mocap_bridge)
     return p
 
 

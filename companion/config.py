@@ -79,9 +79,11 @@ class AgentVehicle(Strict):
 class AgentMocap(Strict):
     """Per-agent motion-capture settings."""
 
-    rigid_body: int | None = Field(None, ge=0, description="rigid-body id in the mocap system, for the ground's mocap "
-                                                          "bridge (default: the agent id); the daemon reads "
-                                                          "<prefix>/mocap/<agent id>")
+    rigid_body: Annotated[int, Field(ge=0)] | Annotated[str, Field(min_length=1)] | None = Field(
+        None, description="this agent's body in the mocap bridge's source (docs/mocap_bridge.md): motioncapture: "
+                          "the rigid body's name (a number means the name that number spells; default: the agent's "
+                          "name, else its id); px4-sitl: the PX4 instance's MAVLink system id (default: "
+                          "vehicle.system_id, else the agent id); the daemon reads <prefix>/mocap/<agent id>")
 
 
 class AgentConfig(Strict):
@@ -303,6 +305,44 @@ class VehicleConfig(Strict):
     plant: Literal["ideal", "realistic"] = Field("realistic", description="sim driver: the plant model")
 
 
+MOTIONCAPTURE_TYPES = ("vicon", "optitrack", "qualisys", "vrpn", "mock", "optitrack_closed_source", "nokov",
+                       "motionanalysis", "fzmotion")
+
+
+class MocapBridgeConfig(Strict):
+    """``companion mocap-bridge``: the ground station's bridge from a pose source to MOCAP messages on
+    <prefix>/mocap/<id> (docs/mocap_bridge.md)."""
+
+    source: Literal["motioncapture", "px4-sitl"] = Field(
+        "motioncapture", description="motioncapture: a lab's mocap system through libmotioncapture; px4-sitl: the "
+                                     "ground truth (HIL_STATE_QUATERNION) of PX4 SITL instances")
+    type: Literal[MOTIONCAPTURE_TYPES] | None = Field(  # type: ignore[valid-type]
+        None, description="motioncapture: the system (libmotioncapture's name); required, no default: 'mock' serves "
+                          "fixed poses for tests and must be chosen on purpose")
+    hostname: str | None = Field(None, description="motioncapture: the mocap server's address (libmotioncapture's "
+                                                   "default: localhost)")
+    options: dict[str, str | int | float | bool] = Field(
+        default_factory=dict, description="motioncapture: further connect options passed to libmotioncapture as "
+                                          "text (e.g. interface_ip, port_command; mock: rigid_bodies, frequency)")
+    connection: str = Field("udpin:0.0.0.0:14550", description="px4-sitl: where to listen for the instances' GCS "
+                                                               "links, udpin:HOST:PORT (not 14540-14549: the "
+                                                               "daemons' MAVSDK ports)")
+    origin: list[Finite] | None = Field(
+        None, description="px4-sitl: [lat deg, lon deg, alt m AMSL] of the swarm frame's ENU origin; required there")
+    rate_hz: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = Field(
+        50.0, description="px4-sitl: the HIL_STATE_QUATERNION rate asked of each instance (Hz)")
+    latency: Annotated[float, Field(ge=0, le=10, allow_inf_nan=False)] = Field(
+        0.0, description="injected: each pose is published this long (s) after its capture (meas_time stays the "
+                         "capture time)")
+    noise: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = Field(
+        0.0, description="injected: Gaussian noise (m, standard deviation per axis) added to each position "
+                         "(seeded by sim.seed)")
+    missing_after: Positive = Field(0.5, description="a body unseen this long (s) is logged as missing (once per "
+                                                     "episode, at most every 10 s per body), then as recovered")
+    connect_timeout: Positive = Field(10.0, description="give up (exit 2) when the source is not reachable or "
+                                                        "yields no pose of any body within this long (s)")
+
+
 class MocapConfig(Strict):
     """Where the agent's own state comes from: ``zenoh`` (MOCAP poses from the
     ground's mocap bridge), ``sim`` (the simulator: the in-process sim vehicle's
@@ -312,10 +352,13 @@ class MocapConfig(Strict):
 
     driver: Literal["sim", "zenoh", "vehicle"] = "sim"
     frame: Literal["enu", "ned", "optitrack_yup"] = Field(
-        "enu", description="the frame the mocap bridge publishes in; each MOCAP message also names its frame, "
-                           "and the daemon converts by that")
+        "enu", description="the frame the mocap bridge publishes in: with the motioncapture source the mocap "
+                           "system's own frame (published as it streams); px4-sitl always publishes enu. Each MOCAP "
+                           "message also names its frame, and the daemon converts by that")
     rate_hz: Positive = Field(20.0, description="the mocap bridge's rate (informational)")
     velocity_source: Literal["estimator", "vehicle"] = "estimator"
+    bridge: MocapBridgeConfig = Field(default_factory=lambda: MocapBridgeConfig(),
+                                      description="companion mocap-bridge, on the ground station")
 
 
 class LoggingConfig(Strict):
@@ -417,6 +460,27 @@ def _cross_check(cfg: SwarmConfig) -> list[tuple[tuple, str]]:
     for key in ("min", "max"):
         if len(getattr(cfg.safety.geofence, key)) != 3:
             errs.append((("safety", "geofence", key), "expected [x, y, z]"))
+    errs += _check_bridge(cfg.mocap.bridge)
+    return errs
+
+
+def _check_bridge(b: MocapBridgeConfig) -> list[tuple[tuple, str]]:
+    import re
+
+    errs = []
+    path = ("mocap", "bridge")
+    m = re.fullmatch(r"udpin:([^:]+):(\d{1,5})", b.connection)
+    if m is None or not 1 <= int(m.group(2)) <= 65535:
+        errs.append((path + ("connection",), f"expected udpin:HOST:PORT, e.g. udpin:0.0.0.0:14550, got {b.connection!r}"))
+    elif 14540 <= int(m.group(2)) <= 14549:
+        errs.append((path + ("connection",), f"port {m.group(2)} is a PX4 SITL offboard port (14540 + i) the daemons' "
+                                             f"MAVSDK links use; the instances' GCS links send to 14550"))
+    if b.origin is not None:
+        if len(b.origin) != 3:
+            errs.append((path + ("origin",), f"expected [lat, lon, alt], got {len(b.origin)} values"))
+        elif not (-90 <= b.origin[0] <= 90 and -180 <= b.origin[1] <= 180):
+            errs.append((path + ("origin",), f"latitude must be in [-90, 90] and longitude in [-180, 180] degrees, "
+                                             f"got {b.origin[0]:g}, {b.origin[1]:g}"))
     return errs
 
 

@@ -484,6 +484,9 @@ _STREAM_DEFAULT_HZ: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
 }
 
+#: streams PX4 sends only when asked (SET_MESSAGE_INTERVAL), and their rate for an interval of 0
+_ON_REQUEST_HZ: dict[int, float] = {mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: 25.0}
+
 _EARTH_RADIUS = 6371000.0  # CONSTANTS_RADIUS_OF_EARTH (lib/geo)
 _DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL default (PX4_HOME_LAT/LON/ALT)
 
@@ -507,6 +510,10 @@ class PX4StandIn:
     max_setpoints: length of the :attr:`setpoints` record.
     ground_z: the ENU height the local estimate reads on the ground without vision height (PX4 v1.16
         SIH with its GNSS-based EKF2 read -0.27 and -0.80 m); the estimate keeps that bias in flight.
+    gcs_link: (host, port) of a ground station, as SITL's GCS link sends to UDP 14550: HEARTBEAT at 1 Hz
+        goes there (from this stand-in's one socket); what it sends back is answered, but never moves the
+        MAVSDK stream. Streams asked for with SET_MESSAGE_INTERVAL that PX4 does not stream by default
+        (HIL_STATE_QUATERNION: the plant's ground truth) go to whoever asked, as PX4 sets streams per link.
     """
 
     def __init__(
@@ -525,6 +532,7 @@ class PX4StandIn:
         rate_hz: float = 100.0,
         max_setpoints: int = 100_000,
         ground_z: float = 0.0,
+        gcs_link: tuple[str, int] | None = None,
     ) -> None:
         if not 0 <= instance <= 253:
             raise ValueError(f"instance must be in 0..253, got {instance}")
@@ -616,6 +624,10 @@ class PX4StandIn:
         self._dest: tuple[str, int] | None = None
         self._reply_addr: tuple[str, int] | None = None
         self._gcs_locked = False
+        self.gcs_link = None if gcs_link is None else (str(gcs_link[0]), int(gcs_link[1]))
+        self._requested: dict[tuple[int, tuple[str, int]], float] = {}  # (msg id, requester) -> interval
+        self._requested_due: dict[tuple[int, tuple[str, int]], float] = {}
+        self._gcs_link_due = 0.0
 
         self._mav = mavlink.MAVLink(_Writer(self), srcSystem=self.system_id, srcComponent=self.component_id)
         self._mav.robust_parsing = True
@@ -898,7 +910,7 @@ class PX4StandIn:
             with self._lock:
                 if self._link_is_down(time.monotonic()):
                     continue
-                if not self._gcs_locked:
+                if not self._gcs_locked and (addr[0], addr[1]) != self.gcs_link:
                     self.gcs_address = (addr[0], addr[1])  # answer where the GCS's packets come from
                 self._reply_addr = (addr[0], addr[1])
                 try:
@@ -1053,6 +1065,14 @@ class PX4StandIn:
 
     def _cmd_set_message_interval(self, p: tuple[float, ...]) -> int:
         msg_id = int(p[0] + 0.5)
+        if msg_id in _ON_REQUEST_HZ and self._reply_addr is not None:
+            key = (msg_id, self._reply_addr)
+            if p[1] < -0.5:
+                self._requested.pop(key, None)
+            else:
+                self._requested[key] = 1.0 / _ON_REQUEST_HZ[msg_id] if p[1] < 0.5 else max(p[1] * 1e-6, self.T)
+            self._requested_due.pop(key, None)
+            return mavlink.MAV_RESULT_ACCEPTED
         if msg_id not in _STREAM_DEFAULT_HZ:
             return mavlink.MAV_RESULT_FAILED  # Mavlink::configure_stream: no such stream
         interval_us = p[1]
@@ -1725,6 +1745,14 @@ class PX4StandIn:
                 self._send_stream(msg_id, now)
                 nxt = due + interval
                 self._next_due[msg_id] = nxt if nxt > now else now + interval
+        for key, interval in list(self._requested.items()):
+            due = self._requested_due.get(key, now)
+            if now >= due:
+                self._send_stream(key[0], now, key[1])
+                self._requested_due[key] = due + interval if due + interval > now else now + interval
+        if self.gcs_link is not None and now >= self._gcs_link_due:
+            self._gcs_link_due = now + 1.0
+            self._send_stream(mavlink.MAVLINK_MSG_ID_HEARTBEAT, now, self.gcs_link)
         # PARAM_REQUEST_LIST answers, paced like PX4 (a few per loop)
         for _ in range(min(5, len(self._param_queue))):
             i, dest = self._param_queue.popleft()
@@ -1858,6 +1886,14 @@ class PX4StandIn:
                                          amsl - self._home[2], math.nan, -p[2]))
         elif msg_id == mavlink.MAVLINK_MSG_ID_SYSTEM_TIME:
             send(M.system_time_encode(int(time.time() * 1e6), tb))
+        elif msg_id == mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:  # streams/HIL_STATE_QUATERNION.hpp: ground truth
+            p, v, a = self._plant.p, self._plant.v, self._plant.a
+            lat, lon, alt = self._ned_to_global(p)
+            r, pi, y = self._attitude()
+            mg = [int(round(max(-32767.0, min(32767.0, c / GRAVITY * 1000.0)))) for c in a]
+            send(M.hil_state_quaternion_encode(int((time.monotonic() - self._t0) * 1e6), self._quat(r, pi, y), 0.0,
+                                               0.0, self._yaw_rate, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                               int(round(alt * 1000)), *(int(round(c * 100)) for c in v), 0, 0, *mg))
 
     def _voltage(self) -> float:
         return 4 * (3.5 + 0.7 * self._battery)
@@ -1904,6 +1940,13 @@ class PX4StandIn:
 # --------------------------------------------------------------------------
 
 
+def _parse_address(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        raise argparse.ArgumentTypeError("expected HOST:PORT")
+    return host, int(port)
+
+
 def _parse_home(text: str) -> tuple[float, float, float]:
     parts = [float(x) for x in text.split(",")]
     if len(parts) != 3:
@@ -1923,6 +1966,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--start-ned", type=_parse_home, default=(0.0, 0.0, 0.0), help="N,E,D start position (m)")
     ap.add_argument("--ground-z", type=float, default=0.0, metavar="M",
                     help="ENU height the local estimate reads on the ground (SIH's GNSS EKF2: -0.3 to -0.8)")
+    ap.add_argument("--gcs-link", type=_parse_address, default=None, metavar="HOST:PORT",
+                    help="a ground station like SITL's GCS link (127.0.0.1:14550): heartbeats, requested streams")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="parameter override")
     ap.add_argument("--log-level", default="INFO")
     args = ap.parse_args(argv)
@@ -1933,7 +1978,7 @@ def main(argv: list[str] | None = None) -> int:
         overrides[name.strip()] = float(value)
     stand_in = PX4StandIn(args.instance, plant=args.plant, local_port=args.local_port, gcs_host=args.gcs_host,
                           gcs_port=args.gcs_port, home=args.home, start_ned=args.start_ned, params=overrides,
-                          ground_z=args.ground_z)
+                          ground_z=args.ground_z, gcs_link=args.gcs_link)
     done = threading.Event()
 
     def _on_signal(signum, frame):  # noqa: ARG001

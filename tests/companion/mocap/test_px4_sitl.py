@@ -1,0 +1,234 @@
+"""The bridge's px4-sitl source: the geodetic and attitude conversions against hand-computed cases, and
+the source against PX4 stand-ins over real UDP (in process, and as the CLI process over zenoh)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from companion import keys, wire  # noqa: E402
+from companion.mocap.bridge import Bridge  # noqa: E402
+from companion.mocap.px4_sitl import HIL_STATE_QUATERNION, Px4SitlSource, geodetic_to_enu, hil_state_to_enu  # noqa: E402
+from sim_harness.px4_standin import PX4StandIn  # noqa: E402
+
+from .helpers import ROOT, RecordingTransport, config, free_port, swarm_dict, write_config  # noqa: E402
+
+S = math.sqrt(0.5)
+HOME = (47.397742, 8.545594, 488.0)
+
+
+# ------------------------------------------------------------------ conversions, by hand
+
+
+def test_the_origin_is_zero():
+    assert np.allclose(geodetic_to_enu(*HOME, HOME), 0.0)
+
+
+def test_north_on_the_equator_uses_the_meridian_radius():
+    # M(0) = a (1 - e^2) = 6378137 * (1 - 0.00669437999014) = 6335439.327 m; 1e-5 deg of it = 1.105743 m
+    assert np.allclose(geodetic_to_enu(1e-5, 0.0, 0.0, (0.0, 0.0, 0.0)), [0.0, 1.105743, 0.0], atol=1e-6)
+
+
+def test_east_on_the_equator_uses_the_equatorial_radius():
+    # N(0) = a = 6378137 m; 1e-5 deg = 1.113195 m
+    assert np.allclose(geodetic_to_enu(0.0, 1e-5, 0.0, (0.0, 0.0, 0.0)), [1.113195, 0.0, 0.0], atol=1e-6)
+
+
+def test_east_at_60_degrees_shrinks_with_the_cosine_and_grows_with_height():
+    # N(60) = a / sqrt(1 - e^2 sin^2 60) = 6394209.17 m; (N + 1000) cos 60 * 1e-5 deg = 0.5580811 m
+    assert np.allclose(geodetic_to_enu(60.0, 1e-5, 1000.0, (60.0, 0.0, 1000.0)), [0.5580811, 0.0, 0.0], atol=1e-6)
+
+
+def test_up_is_the_altitude_difference():
+    assert np.allclose(geodetic_to_enu(HOME[0], HOME[1], HOME[2] + 1.25, HOME), [0.0, 0.0, 1.25])
+
+
+def test_longitude_differences_wrap_at_the_antimeridian():
+    e = geodetic_to_enu(0.0, -179.99999, 0.0, (0.0, 179.99999, 0.0))[0]
+    assert e == pytest.approx(2 * 1.113195, abs=1e-5)
+
+
+def _hil(q, lat=HOME[0], lon=HOME[1], alt=HOME[2]):
+    return mavlink.MAVLink_hil_state_quaternion_message(0, list(q), 0, 0, 0, round(lat * 1e7), round(lon * 1e7),
+                                                       round(alt * 1000), 0, 0, 0, 0, 0, 0, 0, 0)
+
+
+def test_level_nose_north_is_a_quarter_turn_in_enu():
+    _, q = hil_state_to_enu(_hil((1.0, 0.0, 0.0, 0.0)), HOME)
+    assert np.allclose(q, (S, 0.0, 0.0, S))
+
+
+def test_level_nose_east_is_the_identity_in_enu():
+    _, q = hil_state_to_enu(_hil((S, 0.0, 0.0, S)), HOME)  # FRD -> NED: yaw +90 deg (clockwise from north)
+    assert np.allclose(q, (1.0, 0.0, 0.0, 0.0))
+
+
+def test_right_wing_down_is_left_wing_up_in_flu():
+    c, s = math.cos(math.radians(15)), math.sin(math.radians(15))
+    _, q = hil_state_to_enu(_hil((c, s, 0.0, 0.0)), HOME)  # FRD roll +30 deg, nose north
+    # ENU: yaw +90 deg, then roll +30 deg about the FLU forward axis: (S, 0, 0, S) x (c, s, 0, 0)
+    assert np.allclose(q, (S * c, S * s, S * s, S * c))
+
+
+def test_position_comes_from_degE7_and_millimetres():
+    dn = 1e-5  # deg north: 1.1132 m at HOME
+    p, _ = hil_state_to_enu(_hil((1, 0, 0, 0), lat=HOME[0] + dn, alt=HOME[2] + 2.0), HOME)
+    assert p[0] == pytest.approx(0.0, abs=1e-9)
+    assert p[1] == pytest.approx(geodetic_to_enu(HOME[0] + dn, HOME[1], HOME[2], HOME)[1], abs=1e-6)
+    assert p[2] == pytest.approx(2.0)
+
+
+# ------------------------------------------------------------------ against stand-ins on UDP
+
+
+class Instances:
+    """PX4 stand-ins 0..n-1 sending their GCS link to ``port``; their MAVSDK streams go to a socket here."""
+
+    def __init__(self, port: int, starts) -> None:
+        self.port, self.sinks, self.px4 = port, [], []
+        for i, start in enumerate(starts):
+            self.start(i, start)
+
+    def start(self, i: int, start=(0.0, 0.0, 0.0)) -> PX4StandIn:
+        sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sink.bind(("127.0.0.1", 0))
+        self.sinks.append(sink)
+        px4 = PX4StandIn(i, plant="ideal", local_port=0, gcs_port=sink.getsockname()[1],
+                         gcs_link=("127.0.0.1", self.port), home=HOME, start_ned=start).start()
+        if i < len(self.px4):
+            self.px4[i] = px4
+        else:
+            self.px4.append(px4)
+        return px4
+
+    def close(self) -> None:
+        for p in self.px4:
+            p.stop()
+        for s in self.sinks:
+            s.close()
+
+
+@pytest.fixture
+def sitl():
+    made = []
+
+    def make(starts, **bridge):
+        port = free_port(socket.SOCK_DGRAM)
+        bridge = {"source": "px4-sitl", "origin": list(HOME), "connection": f"udpin:127.0.0.1:{port}",
+                  "rate_hz": 50, **bridge}
+        cfg = config(bridge, agents=[{"id": i + 1} for i in range(len(starts))])
+        inst = Instances(port, starts)
+        made.append(inst)
+        return cfg, inst
+
+    yield make
+    for inst in made:
+        inst.close()
+
+
+def _run(cfg, duration: float, during=None):
+    tr = RecordingTransport()
+    bridge = Bridge(cfg, Px4SitlSource(cfg, Px4SitlSource.resolve(cfg)), tr)
+    th = None
+    if during is not None:
+        th = threading.Thread(target=during, daemon=True)
+        th.start()
+    rc = asyncio.run(bridge.run(duration))
+    if th is not None:
+        th.join(10)
+    msgs = [wire.decode(wire.Kind.MOCAP, d, expected_id=keys.agent_id(k)) for _, k, d in tr.published]
+    return bridge, msgs, rc
+
+
+def test_each_instance_is_asked_for_ground_truth_at_its_own_address(sitl):
+    cfg, inst = sitl([(0.0, 0.0, 0.0), (3.0, 4.0, 0.0)])
+    _, msgs, rc = _run(cfg, 1.0)
+    assert rc == 0
+    for px4 in inst.px4:
+        asks = [c for c in px4.commands if c.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL]
+        assert asks and asks[0].params[:2] == (HIL_STATE_QUATERNION, 20000.0)
+        assert asks[0].result == mavlink.MAV_RESULT_ACCEPTED
+    assert {m.sender for m in msgs} == {1, 2}
+
+
+def test_stand_in_truth_arrives_as_enu_poses_in_one_frame(sitl):
+    cfg, _ = sitl([(0.0, 0.0, 0.0), (3.0, 4.0, 0.0)])  # NED start points: instance 1 3 m north, 4 m east
+    _, msgs, _ = _run(cfg, 1.0)
+    last = {m.sender: m for m in msgs}
+    assert all(m.frame == wire.Frame.ENU for m in msgs)
+    # the stand-in's spherical lib/geo and the bridge's WGS-84 plane differ by 0.3 %; degE7 is 1.1 cm
+    assert np.allclose(last[1].position, (0.0, 0.0, 0.0), atol=0.02)
+    assert np.allclose(last[2].position, (4.0, 3.0, 0.0), atol=0.03)
+    for m in last.values():
+        assert np.allclose(m.quaternion, (S, 0.0, 0.0, S), atol=1e-6)  # level, nose north
+
+
+def test_poses_keep_the_requested_rate_and_are_counted(sitl):
+    cfg, _ = sitl([(0.0, 0.0, 0.0)])
+    bridge, msgs, _ = _run(cfg, 2.0)
+    b = bridge.report()["bodies"][0]
+    assert b["received"] == b["published"] == len(msgs) > 0
+    assert b["expected"] >= b["received"] * 0.5  # a 50 Hz nominal rate, of which a loaded machine may drop some
+
+
+def test_an_instance_restarted_on_a_new_port_is_asked_again(sitl):
+    cfg, inst = sitl([(0.0, 0.0, 0.0)])
+
+    def restart():
+        time.sleep(1.0)
+        inst.px4[0].stop()
+        time.sleep(0.5)
+        inst.start(0, (1.0, 0.0, 0.0))  # a new process: another local port, streams nothing until asked
+
+    _, msgs, _ = _run(cfg, 3.5, during=restart)
+    assert np.allclose(msgs[-1].position, (0.0, 1.0, 0.0), atol=0.02)  # the new one, 1 m north
+    assert any(c.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL for c in inst.px4[0].commands)
+
+
+def test_a_system_id_not_in_the_config_is_ignored(sitl):
+    cfg, inst = sitl([(0.0, 0.0, 0.0)])
+    stray = inst.start(1)  # sysid 2, no agent maps to it
+    _, msgs, _ = _run(cfg, 1.0)
+    assert {m.sender for m in msgs} == {1}
+    assert not any(c.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL for c in stray.commands)
+
+
+def test_bridge_process_relays_stand_in_truth_over_zenoh(tmp_path, sitl):
+    udp = free_port(socket.SOCK_DGRAM)
+    zport = free_port()
+    data = swarm_dict({"source": "px4-sitl", "origin": list(HOME), "connection": f"udpin:127.0.0.1:{udp}"},
+                      agents=[{"id": 1}, {"id": 2}], listen_port=zport)
+    inst = Instances(udp, [(0.0, 0.0, 0.0), (0.0, 2.0, 0.0)])
+    proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "mocap-bridge", "--config",
+                             str(write_config(tmp_path, data))], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        from .test_bridge import _listen
+
+        got = asyncio.run(_listen(zport, "mb/mocap/*", 60))
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=10)
+        inst.close()
+    assert proc.returncode == 0, err
+    last = {}
+    for key, payload, t_recv in got:
+        m = wire.decode(wire.Kind.MOCAP, payload, expected_id=keys.agent_id(key), now=t_recv)
+        assert m.meas_time <= t_recv
+        last[m.sender] = m
+    assert set(last) == {1, 2}
+    assert np.allclose(last[2].position, (2.0, 0.0, 0.0), atol=0.02)
+    assert "agent 2 (sysid 2): expected" in out
