@@ -356,7 +356,12 @@ class MocapConfig(Strict):
                            "system's own frame (published as it streams); px4-sitl always publishes enu. Each MOCAP "
                            "message also names its frame, and the daemon converts by that")
     rate_hz: Positive = Field(20.0, description="the mocap bridge's rate (informational)")
-    velocity_source: Literal["estimator", "vehicle"] = "estimator"
+    velocity_source: Literal["estimator", "vehicle"] = Field(
+        "estimator", description="estimator: a least-squares slope over every pose of the last velocity_window s; "
+                                 "vehicle: the autopilot's own velocity estimate (with EKF2 fusing the poses: "
+                                 "IMU-aided, smoother, and what PX4's own velocity loop compares the setpoint with)")
+    velocity_window: Positive = Field(0.05, description="s, the estimator's window (its lag is about half of it); "
+                                                        "coarse poses (PX4 SITL ground truth: 1 cm) need 0.1-0.2")
     bridge: MocapBridgeConfig = Field(default_factory=lambda: MocapBridgeConfig(),
                                       description="companion mocap-bridge, on the ground station")
 

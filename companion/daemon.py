@@ -145,7 +145,7 @@ class Daemon:
         self.geofence = Geofence(sf.geofence.min, sf.geofence.max)
         self.separation = SeparationMonitor(sf.min_separation)
         self.mocap_watch = MocapWatch(sf.mocap_timeout, sf.mocap_land_after)
-        self.estimator = VelocityEstimator()
+        self.estimator = VelocityEstimator(cfg.mocap.velocity_window)
         self.stats = LoopStats()
         self.transport = transport
         self.vehicle = vehicle
@@ -207,8 +207,15 @@ class Daemon:
                 forward = getattr(self.vehicle, "forward_mocap", None)
                 if cfg.vehicle.mocap_forward == "none":
                     forward = None
+
+                def on_pose(pose, forward=forward) -> None:
+                    # every pose, at the mocap rate, into the velocity fit (the tick only sees the newest)
+                    self.estimator.update(pose.meas_time, pose.position)
+                    if forward is not None:
+                        forward(pose)
+
                 self.mocap = ZenohMocap(self.transport, self.prefix, self.id, self.drops, clock=self.now,
-                                        on_pose=forward)
+                                        on_pose=on_pose)
         await self.transport.start()
         self.transport.subscribe(keys.all_states(self.prefix), self._on_state)
         self.transport.subscribe(keys.cmd(self.prefix), self._on_cmd)
@@ -537,7 +544,7 @@ class Daemon:
                 await self._gather(k, t_tick)
             setpoint, tick_info = self._formation_setpoint(k, p3, v3, now)
         elif out in (S.Output.STREAM_FORMATION, S.Output.STREAM_HOLD) and fresh:
-            setpoint = self._hold_setpoint(p3)
+            setpoint = self._hold_setpoint(p3, latch=vs.mode == AutopilotMode.OFFBOARD)
         else:
             self.hold_point = None
         if setpoint is not None:
@@ -557,6 +564,7 @@ class Daemon:
         if self.recorder is not None:
             self.recorder.tick(k=k, t=t_tick, mode=self.sm.phase.name,
                                own={"p": p3, "v": v3, "meas_time": pose.meas_time if pose else None},
+                               vehicle={"p": vs.position, "v": vs.velocity, "mode": vs.mode.value},
                                timing={"wake_late_ms": late * 1e3, "compute_ms": (self.now() - now) * 1e3,
                                        "mocap_age_ms": (now - pose.meas_time) * 1e3 if pose else None},
                                **tick_info)
@@ -622,9 +630,12 @@ class Daemon:
                 "u": u, "neighbours": nb_info, "Df_local": float(np.linalg.norm(eps_i)), "kappa": kappa}
         return (v_sp, a_sp), info
 
-    def _hold_setpoint(self, p3):
-        """Hold the point where streaming started (HOVER before START, or before the epoch)."""
-        if self.hold_point is None:
+    def _hold_setpoint(self, p3, latch: bool = True):
+        """Hold the point where the autopilot took our setpoints (HOVER in OFFBOARD, or before the
+        epoch). Until it does (``latch`` False: PX4 holds on its own, e.g. still settling after its
+        take-off), the point follows the vehicle, so that OFFBOARD starts with a still setpoint
+        instead of pulling the vehicle back to where streaming began."""
+        if self.hold_point is None or not latch:
             self.hold_point = np.array(p3, dtype=float)
             self.hold_point[2] = max(self.hold_point[2], self.ground_z + 0.2)
         err = self.hold_point - p3

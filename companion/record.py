@@ -106,6 +106,11 @@ TICK_SCHEMA = {
             "v": _vec("m/s, ENU velocity [x, y, z]"),
             "meas_time": _num("s, swarm clock: capture time of the measurement"),
         }),
+        "vehicle": _obj("the autopilot's own estimate at this tick, in its local frame (ENU), to compare with own", {
+            "p": _vec("m, ENU position [x, y, z]"),
+            "v": _vec("m/s, ENU velocity [x, y, z]"),
+            "mode": {"type": "string", "description": "autopilot mode"},
+        }),
         "h": _obj("formation vector h_i(k) used, per control axis", {
             "p": _vec("m, h_ip"), "v": _vec("m/s, h_iv"), "a": _vec("m/s^2, h_ia (eq. 6)"),
         }),

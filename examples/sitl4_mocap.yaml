@@ -52,9 +52,11 @@ safety:
 
 vehicle:
   takeoff_altitude: 1.2
+  yaw_deg: 90.0          # ENU: facing north, as SIH spawns them (no turn when OFFBOARD starts)
 
 mocap:
   driver: zenoh
   rate_hz: 100
+  velocity_source: vehicle   # EKF2 fuses the poses: its velocity is what PX4 tracks the setpoint with
 
 logging: {level: info, record: true, record_dir: records}

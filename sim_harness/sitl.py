@@ -66,6 +66,8 @@ MOCAP_PARAMS: dict[str, float] = {
     "EKF2_MAG_TYPE": 5,  # no magnetometer fusion (vision yaw)
     "EKF2_BARO_CTRL": 0,
     "EKF2_EV_DELAY": 5,  # ms: the bridge -> daemon -> MAVLink latency measured here (README)
+    "EKF2_EVP_NOISE": 0.02,  # m: a mocap pose is good to ~1 cm (the truth's lat/lon resolution), not the 0.1 default
+    "EKF2_EVA_NOISE": 0.05,  # rad
     "IMU_GYRO_CAL_EN": 0,  # a SITL timer race froze one instance's sensors at arming
     "COM_RC_IN_MODE": 4,  # no RC in SITL
     "NAV_RCL_ACT": 0,
@@ -366,8 +368,7 @@ async def sitl_mission(swarm: SitlSwarm, truth: Truth, duration: float, *, hover
         tl["t_hover"] = time.time()
         await asyncio.sleep(2.0)
         epoch = start_epoch(swarm.cfg.T, hover + 1.5, time.time())
-        start = await swarm.start_command(epoch)
-        tl.update(start)
+        tl["entry"] = await swarm.start_command(epoch)
         await swarm.wait_for(in_mode(F.FORMATION), timeout)
         tl["epoch"] = epoch
         while time.time() < epoch + duration:
@@ -457,7 +458,7 @@ def write_truth_csv(truth: Truth, path: Path) -> None:
 
 
 def run(cfg: SwarmConfig, out: Path, duration: float, *, px4: str | None = None, hover: float = 8.0,
-        origin=(47.397742, 8.545594, 488.0), make_figures: bool = True) -> dict:
+        origin=(47.397742, 8.545594, 489.4), make_figures: bool = True) -> dict:
     """One SITL mission; returns (and writes to DIR/summary.json) its numbers."""
     build_dir = px4_build(px4)
     out.mkdir(parents=True, exist_ok=True)
@@ -479,7 +480,8 @@ def run(cfg: SwarmConfig, out: Path, duration: float, *, px4: str | None = None,
     finally:
         swarm.close()
     summary["timeline"] = {k: v for k, v in tl.items() if not isinstance(v, (list, dict))}
-    slots = tl.get("slots") or list(range(cfg.n))
+    summary["entry"] = {k: v for k, v in tl.get("entry", {}).items() if k != "slots"}
+    slots = tl.get("entry", {}).get("slots") or list(range(cfg.n))
     summary["slots"] = [int(s) + 1 for s in slots]
     result = score(cfg, truth, tl, slots, hover)
     series = result.pop("_series", None)

@@ -247,6 +247,7 @@ class MavsdkVehicle(Vehicle):
         self._mavsdk_connected = False
         self._last_rx = -math.inf  # monotonic time of the last HEARTBEAT or telemetry
         self._last_pos_rx = -math.inf
+        self._last_global_rx = -math.inf  # GLOBAL_POSITION_INT (MAVSDK's health flag for it follows the GPS bit)
         self._position = np.full(3, np.nan)
         self._velocity = np.full(3, np.nan)
         self._q_ned = np.full(4, np.nan)
@@ -376,6 +377,11 @@ class MavsdkVehicle(Vehicle):
             with self._lock:
                 self._battery = pct / 100.0 if math.isfinite(pct) and pct >= 0 else float("nan")
 
+        def on_global(pos, _ud) -> None:  # GLOBAL_POSITION_INT: PX4 sends it once EKF2 has a global position
+            if math.isfinite(pos.latitude_deg) and math.isfinite(pos.longitude_deg):
+                with self._lock:
+                    self._last_global_rx = time.monotonic()
+
         def on_health(h, _ud) -> None:
             with self._lock:
                 self._health = h
@@ -391,6 +397,7 @@ class MavsdkVehicle(Vehicle):
         tel.subscribe_in_air(on_in_air)
         tel.subscribe_battery(on_battery)
         tel.subscribe_health(on_health)
+        tel.subscribe_position(on_global)
         self._is_connected_sub = self._raw.subscribe_is_connected(on_connected)
         on_connected(self._raw.is_connected())
         if self._mavsdk_connected:
@@ -543,7 +550,7 @@ class MavsdkVehicle(Vehicle):
                 await self._report_mocap_latency()
             if h is None or self.mocap_sent == 0 or attempts >= ORIGIN_ATTEMPTS:
                 continue
-            if h.is_global_position_ok:
+            if h.is_global_position_ok or now - self._last_global_rx < 1.0:
                 if attempts:
                     log.info("agent %d: EKF2 has a global position (origin %.6f, %.6f, %.1f m)", self.agent_id,
                              o.latitude, o.longitude, o.altitude)
