@@ -110,6 +110,13 @@ class _FormationBase(Strict):
                     "start, so that the way in does not cross (docs/daemon.md); the whole formation only, not a "
                     "sequence step",
     )
+    entry: NonNeg = Field(
+        0.0,
+        description="s: > 0: at START the formation begins where the agents hover (the ground sends those positions "
+                    "in the START) and blends into the shape over this long, so the way in is h itself and the "
+                    "entry check sees the paths flown; 0: the formation starts on the shape (the paper's). The "
+                    "whole formation only, not a sequence step",
+    )
 
 
 class CircleFormation(_FormationBase):
@@ -290,6 +297,15 @@ class VehicleConfig(Strict):
                                                  "PX4 SITL's scheme (unless the agent overrides the connection)")
     takeoff_altitude: Positive = Field(1.2, description="m above home (the paper's 1.2 m)")
     setpoint_mode: Literal["velocity_acceleration", "velocity"] = "velocity_acceleration"
+    hover: Literal["autopilot", "offboard"] = Field(
+        "autopilot", description="after take-off: autopilot: PX4 hovers in its own Hold (on its own estimate) until "
+                                 "START; offboard: the daemon switches to OFFBOARD at once and hovers the vehicle on "
+                                 "its mocap-fed hold setpoints (what a mocap lab wants: PX4's Hold drifted 0.1-0.4 m "
+                                 "in SITL)")
+    hold_kp: Positive = Field(0.95, description="1/s: the daemon's own hover, v = hold_kp e + hold_ki * integral of e "
+                                               "(e: hover point - mocap position); 0.95 is PX4's MPC_XY_P")
+    hold_ki: NonNeg = Field(0.0, description="1/s^2: integral gain of the hover; it removes what the autopilot's "
+                                             "velocity estimate gets wrong for seconds at a time (SITL: 0.3)")
     yaw_deg: Finite = 0.0
     connect_timeout: Positive = 30.0
     offboard_retries: Annotated[int, Field(ge=0, le=20)] = 3
@@ -499,6 +515,9 @@ def _check_formation(f, n: int, d: int, path: tuple) -> list[tuple[tuple, str]]:
                 errs.append((path + ("steps", m + 1, "start"), "start times must increase"))
         for m, st in enumerate(f.steps):
             errs += _check_formation(st.shape, n, d, path + ("steps", m, "shape"))
+            if st.shape.entry:
+                errs.append((path + ("steps", m, "shape", "entry"),
+                             "entry belongs to the whole formation (formation.entry), not to a step"))
             if st.shape.assign != "none":
                 errs.append((path + ("steps", m, "shape", "assign"),
                              "assign belongs to the whole formation (formation.assign), not to a step"))

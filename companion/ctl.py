@@ -26,8 +26,8 @@ import numpy as np
 
 from . import keys, wire
 from .config import SwarmConfig
-from .core.assignment import Clearance, assign_slots, entry_clearance
-from .core.formation import sample
+from .core.assignment import Clearance, assign_slots, entry_clearance, path_clearance
+from .core.formation import entry_from_hover, sample
 from .scenario import build
 
 GROUND = 0
@@ -67,10 +67,11 @@ class EntryPlan:
 
     slots: tuple[int, ...] | None
     clearance: Clearance
+    positions: tuple[tuple[float, ...], ...] | None = None  # where each agent hovers, with formation.entry
 
     @property
     def payload(self) -> str:
-        return "" if self.slots is None else wire.format_assignment(self.slots)
+        return wire.format_start_payload(self.slots, self.positions)
 
     def describe(self) -> str:
         c = self.clearance
@@ -100,12 +101,22 @@ def plan_entry(cfg: SwarmConfig, positions: Mapping[int, Sequence[float]], targe
     if auto and target:
         raise ValueError("formation.assign: auto assigns the slots of the whole swarm: start it without --target")
     perm = assign_slots(p, slots) if auto else np.arange(n)
+    assigned = tuple(int(s) + 1 for s in perm) if auto else None
+    if cfg.formation.entry > 0 and not target:
+        # the formation starts where the agents hover and blends into the shape: check the paths h gives
+        shape = entry_from_hover(sc.formation, p, perm, cfg.formation.entry)
+        kk = np.arange(int(math.ceil((cfg.formation.entry + 1.0) / cfg.T)) + 1)
+        c = path_clearance(sample(shape, kk, cfg.T, exact=sc.exact).hp)
+        agent_of = np.argsort(perm)  # slot -> agent index
+        c = Clearance(c.distance, int(agent_of[c.i]), int(agent_of[c.j]), c.s)
+        rounded = tuple(tuple(round(float(x), 2) for x in row) for row in p)
+        return EntryPlan(assigned, c, rounded)
     goal = slots[perm]
     if target:
         goal = np.where(np.arange(n)[:, None] == target - 1, goal, p)  # the others stay where they are
     elif cfg.gains.k11 == 0:
         goal = goal + (p.mean(axis=0) - goal.mean(axis=0))
-    return EntryPlan(tuple(int(s) + 1 for s in perm) if auto else None, entry_clearance(p, goal))
+    return EntryPlan(assigned, entry_clearance(p, goal))
 
 
 def start_epoch(T: float, lead: float, now: float) -> float:
@@ -140,6 +151,7 @@ class SwarmView:
         self.health: dict[int, tuple[wire.Health, float]] = {}
         self.k0: int | None = None
         self.sigma = np.arange(cfg.n)  # the slot of each agent (0-based), from the START heard
+        self.formation = self.sc.formation  # and the formation it started (with its entry)
         self.drops = wire.DropCounter()
 
     def on_state(self, key, payload, recv):
@@ -160,6 +172,13 @@ class SwarmView:
             self.k0 = math.floor(msg.epoch / self.cfg.T + 1e-9)
             slots = msg.assignment
             self.sigma = np.arange(self.cfg.n) if slots is None or len(slots) != self.cfg.n else np.array(slots) - 1
+            self.formation = self.sc.formation
+            if msg.hover_positions is not None and self.cfg.formation.entry > 0:
+                try:  # the formation the daemons fly: entered from where they hovered
+                    self.formation = entry_from_hover(self.sc.formation, np.array(msg.hover_positions), self.sigma,
+                                                      self.cfg.formation.entry)
+                except ValueError:
+                    pass
 
     def formation_error(self) -> float | None:
         """Df over the agents' newest states (each at its own sample), when the start is known."""
@@ -170,7 +189,7 @@ class SwarmView:
         for j, (s, _) in self.states.items():
             if s.mode != wire.FlightMode.FORMATION:
                 return None
-            h = sample(self.sc.formation, [max(s.k - self.k0, 0)], self.cfg.T, exact=self.sc.exact)
+            h = sample(self.formation, [max(s.k - self.k0, 0)], self.cfg.T, exact=self.sc.exact)
             m = self.sigma[j - 1]
             e = np.concatenate([np.array(s.position[:d]) - h.hp[0, m], np.array(s.velocity[:d]) - h.hv[0, m]])
             total += float(e @ e)

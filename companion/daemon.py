@@ -40,7 +40,7 @@ from . import keys, wire
 from . import statemachine as S
 from .clock import SwarmClock, Ticker
 from .config import SwarmConfig
-from .core.formation import Formation, FormationSequence, sample
+from .core.formation import Formation, FormationSequence, entry_from_hover, sample
 from .core.protocol import agent_input
 from .estimator import VelocityEstimator
 from .neighbours import NeighbourTable
@@ -52,7 +52,7 @@ from .vehicle.base import AutopilotMode, Vehicle, VehicleError
 log = logging.getLogger("companion")
 
 HEIGHT_P = 1.0  # height hold for axes = 2: v_z = HEIGHT_P (z_ref - z)
-HOLD_P = 0.95  # position hold while streaming (HOVER): v = HOLD_P (p_ref - p), as PX4's MPC_XY_P
+HOLD_I_MAX = 0.3  # m/s: the most the hover's integral term may add
 GROUND_ID = 0  # the ground station's sender id
 GROUND_Z_MAX = 1.5  # m: a ground level measured beyond this before take-off is not trusted
 TAKEOVER_SETTLE = 2.0  # s after a mode command before a different autopilot mode counts as a takeover
@@ -137,10 +137,11 @@ class Daemon:
         self.sigma = np.arange(cfg.n)
         self.slot = self.i  # = sigma[i]: this agent's row of h
         self._start_sigma = self.sigma  # from the START being handled
+        self._start_formation: Formation = self.sc.formation  # and the formation it flies
         self.drops = wire.DropCounter()
         self.seq = wire.SeqCounter()
         self.neighbours = NeighbourTable(agent_id, cfg.T, cfg.delays.tau_max, cfg.safety.neighbour_timeout)
-        self.sm = S.FlightStateMachine.from_config(cfg.safety)
+        self.sm = S.FlightStateMachine.from_config(cfg.safety, hover_offboard=cfg.vehicle.hover == "offboard")
         sf = cfg.safety
         self.geofence = Geofence(sf.geofence.min, sf.geofence.max)
         self.separation = SeparationMonitor(sf.min_separation)
@@ -154,6 +155,7 @@ class Daemon:
         self.notifier = notifier
         self.watchdog: Watchdog | None = None
         self.hold_point: np.ndarray | None = None
+        self._hold_integral = np.zeros(3)
         self.altitude = cfg.vehicle.takeoff_altitude
         self.ground_z = 0.0  # z measured on the ground at the take-off command
         self._arrived = asyncio.Event()
@@ -314,6 +316,12 @@ class Daemon:
                 self.drops.record("bad_assignment")
                 return
             self._start_sigma = np.arange(self.cfg.n) if slots is None else np.array(slots) - 1
+            try:
+                self._start_formation = self._entry_formation(msg.hover_positions, self._start_sigma)
+            except ValueError as exc:
+                log.warning("START rejected: %s", exc)
+                self.drops.record("bad_entry")
+                return
             self._post(S.CmdStart(msg.epoch), f"ground: start at {msg.epoch:.3f}"
                        + (f", slot {self._start_sigma[self.i] + 1} ({msg.payload})" if slots else ""))
         elif msg.command == C.LAND:
@@ -366,6 +374,19 @@ class Daemon:
         self.formation = FormationSequence((self.formation, new), (0.0, max(kappa, 1) * self.T), transition=2.0)
         self._event("set_formation", f"new formation from sample {start}")
 
+    def _entry_formation(self, positions, sigma) -> Formation:
+        """The formation a START flies: with ``formation.entry`` > 0 and the hover positions the
+        ground sent, it begins where the agents hover and blends into the shape (eq. (10) still
+        holds); otherwise the shape itself. ValueError if the positions do not fit the swarm."""
+        shape = self.sc.formation
+        if self.cfg.formation.entry <= 0:
+            return shape
+        if positions is None:
+            log.warning("START without hover positions (from=): formation.entry is %g s, but the formation "
+                        "starts on the shape", self.cfg.formation.entry)
+            return shape
+        return entry_from_hover(shape, np.array(positions, dtype=float), sigma, self.cfg.formation.entry)
+
     def _post(self, event, detail: str) -> None:
         self._pending.append((event, detail))
 
@@ -383,6 +404,7 @@ class Daemon:
         if isinstance(event, S.CmdStart):
             self.k0 = self.clock.k_of(event.epoch)
             self.sigma, self.slot = self._start_sigma, int(self._start_sigma[self.i])
+            self.formation = self._start_formation
         self._apply(tr, detail)
 
     def _apply(self, tr, detail: str = "") -> None:
@@ -638,8 +660,13 @@ class Daemon:
         if self.hold_point is None or not latch:
             self.hold_point = np.array(p3, dtype=float)
             self.hold_point[2] = max(self.hold_point[2], self.ground_z + 0.2)
+            self._hold_integral = np.zeros(3)
         err = self.hold_point - p3
-        return HOLD_P * err, np.zeros(3)
+        vc = self.cfg.vehicle
+        if vc.hold_ki > 0:  # bounded, so that it cannot wind up to more than HOLD_I_MAX m/s
+            self._hold_integral = np.clip(self._hold_integral + self.T * err, -HOLD_I_MAX / vc.hold_ki,
+                                          HOLD_I_MAX / vc.hold_ki)
+        return vc.hold_kp * err + vc.hold_ki * self._hold_integral, np.zeros(3)
 
     # ---------------------------------------------------------- network out
     def _publish_state(self, k, meas_time, p3, v3, mode) -> None:

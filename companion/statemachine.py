@@ -59,6 +59,7 @@ STANDDOWN; AIRBORNE = FLYING + STANDDOWN; ALL. The table is the output of
     CONNECTED                      CmdTakeoff                     [takeoff_ok]   -> TAKEOFF       ARM AUTOPILOT_TAKEOFF
     ARMED                          CmdTakeoff                     [takeoff_ok]   -> TAKEOFF       AUTOPILOT_TAKEOFF
     ARMED                          Disarmed                                      -> CONNECTED     -
+    TAKEOFF                        ReachedAltitude                [hover_offboard] -> HOVER         START_OFFBOARD
     TAKEOFF                        ReachedAltitude                               -> HOVER         -
     HOVER                          CmdStart                       [start_ok]     -> FORMATION     START_OFFBOARD
     FORMATION                      CmdHold                                       -> HOVER         -
@@ -107,6 +108,9 @@ STANDDOWN; AIRBORNE = FLYING + STANDDOWN; ALL. The table is the output of
 
 Guards:
 
+* ``hover_offboard``: the machine was made with ``hover_offboard`` (config
+  ``vehicle.hover: offboard``): the daemon hovers the vehicle in OFFBOARD on
+  its own mocap-fed hold setpoints, instead of leaving it in PX4's Hold.
 * ``takeoff_ok``: the altitude is finite and > 0; the link and mocap are not
   known to be lost; no Shutdown has been received.
 * ``start_ok``: the epoch is finite; mocap is not known to be lost; no
@@ -546,6 +550,7 @@ TABLE: Final[tuple[Rule, ...]] = (
     _rule(P.CONNECTED, CmdTakeoff, P.TAKEOFF, A.ARM, A.AUTOPILOT_TAKEOFF, guard="takeoff_ok"),
     _rule(P.ARMED, CmdTakeoff, P.TAKEOFF, A.AUTOPILOT_TAKEOFF, guard="takeoff_ok"),
     _rule(P.ARMED, Disarmed, P.CONNECTED),
+    _rule(P.TAKEOFF, ReachedAltitude, P.HOVER, A.START_OFFBOARD, guard="hover_offboard"),
     _rule(P.TAKEOFF, ReachedAltitude, P.HOVER),
     _rule(P.HOVER, CmdStart, P.FORMATION, A.START_OFFBOARD, guard="start_ok"),
     _rule(P.FORMATION, CmdHold, P.HOVER),
@@ -679,6 +684,10 @@ def _start_ok(sm: FlightStateMachine, ev: Event) -> str | None:
     return None
 
 
+def _hover_offboard(sm: FlightStateMachine, ev: Event) -> str | None:
+    return None if sm.hover_offboard else "the autopilot hovers on its own (vehicle.hover: autopilot)"
+
+
 def _mocap_only(sm: FlightStateMachine, ev: Event) -> str | None:
     return None if sm.hold_causes == {"MocapLost"} else f"holding for {sorted(sm.hold_causes)}"
 
@@ -700,6 +709,7 @@ def _pilot_flying(sm: FlightStateMachine, ev: Event) -> str | None:
 GUARDS: Final[dict[str, Guard]] = {
     "takeoff_ok": _takeoff_ok,
     "start_ok": _start_ok,
+    "hover_offboard": _hover_offboard,
     "mocap_only": _mocap_only,
     "mocap_hold": _mocap_hold,
     "link_lost": _link_lost,
@@ -737,10 +747,12 @@ class FlightStateMachine:
     ``history_limit`` bounds ``history`` (the oldest transitions are dropped).
     """
 
-    def __init__(self, hold_before_land: float | None = None, history_limit: int = 1000) -> None:
+    def __init__(self, hold_before_land: float | None = None, history_limit: int = 1000,
+                 hover_offboard: bool = False) -> None:
         if hold_before_land is not None and not (math.isfinite(hold_before_land) and hold_before_land > 0):
             raise ValueError(f"hold_before_land must be finite and > 0, got {hold_before_land!r}")
         self.hold_before_land = hold_before_land
+        self.hover_offboard = bool(hover_offboard)  # HOVER in OFFBOARD on the daemon's own hold setpoints
         self.history_limit = max(1, int(history_limit))
         self.phase: Phase = Phase.BOOT
         self.history: list[Transition] = []

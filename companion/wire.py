@@ -73,6 +73,8 @@ __all__ = [
     "WireError",
     "decode",
     "format_assignment",
+    "format_start_payload",
+    "parse_start_payload",
     "parse_assignment",
     "safe_decode",
     "seq_newer",
@@ -358,13 +360,67 @@ def _enum(name: str, enum: type[IntEnum], x: Any) -> None:
         raise WireError("range", f"{name}={x!r} is not a known {enum.__name__}")
 
 
-#: START's optional payload: each agent's formation slot, ``assign=s_1,s_2,...,s_N`` (1-based, agent i takes
-#: slot s_i; a permutation of 1..N). Empty: agent i takes slot i.
+#: START's optional payload: fields joined by ``;``, each at most once, in this order:
+#: ``assign=s_1,s_2,...,s_N`` each agent's formation slot (1-based, agent i takes slot s_i; a permutation of
+#: 1..N; absent: agent i takes slot i), and ``from=x_1,y_1[,z_1]/.../x_N,y_N[,z_N]`` where each agent hovers
+#: (ENU m, agent i's at place i; with ``formation.entry`` > 0 the formation starts there). Empty: neither.
 ASSIGN_PREFIX: Final = "assign="
+FROM_PREFIX: Final = "from="
+
+
+def parse_start_payload(text: str) -> tuple[tuple[int, ...] | None, tuple[tuple[float, ...], ...] | None]:
+    """A START payload -> (slots, hover positions), each None when absent; WireError('range') otherwise.
+    Whether N is the swarm's size is the receiver's check."""
+    if text == "":
+        return None, None
+    fields = text.split(";")
+    if len(fields) > 2 or (len(fields) == 2 and not (fields[0].startswith(ASSIGN_PREFIX)
+                                                     and fields[1].startswith(FROM_PREFIX))):
+        raise WireError("range", f"CMD.payload of START must be [{ASSIGN_PREFIX}s1,...,sN][;][{FROM_PREFIX}x,y/...],"
+                                 f" got {text[:40]!r}")
+    slots = positions = None
+    for f in fields:
+        if f.startswith(FROM_PREFIX):
+            positions = _parse_positions(f[len(FROM_PREFIX):], text)
+        else:
+            slots = parse_assignment(f)
+    if slots is not None and positions is not None and len(slots) != len(positions):
+        raise WireError("range", f"CMD.payload {text[:40]!r}: {len(slots)} slots but {len(positions)} positions")
+    return slots, positions
+
+
+def _parse_positions(body: str, text: str) -> tuple[tuple[float, ...], ...]:
+    out = []
+    for item in body.split("/"):
+        parts = item.split(",")
+        try:
+            vals = tuple(float(p) for p in parts)
+        except ValueError:
+            vals = ()
+        if len(vals) not in (2, 3) or not all(math.isfinite(v) and abs(v) <= POSITION_LIMIT_M for v in vals) \
+                or any(p.strip() != p or p.lower() in ("nan", "inf", "-inf") for p in parts):
+            raise WireError("range", f"CMD.payload {text[:40]!r}: each hover position must be 2 or 3 finite "
+                                     f"numbers within {POSITION_LIMIT_M:g} m")
+        out.append(vals)
+    if len({len(v) for v in out}) != 1:
+        raise WireError("range", f"CMD.payload {text[:40]!r}: the hover positions must all have the same axes")
+    return tuple(out)
+
+
+def format_start_payload(slots=None, positions=None) -> str:
+    """The START payload for 1-based ``slots`` and/or hover ``positions`` (agent i's at [i - 1], cm); validated."""
+    fields = []
+    if slots is not None:
+        fields.append(ASSIGN_PREFIX + ",".join(str(int(s)) for s in slots))
+    if positions is not None:
+        fields.append(FROM_PREFIX + "/".join(",".join(f"{float(c):.2f}" for c in p) for p in positions))
+    text = ";".join(fields)
+    parse_start_payload(text)
+    return text
 
 
 def parse_assignment(text: str) -> tuple[int, ...] | None:
-    """A START payload -> the slot of each agent (1-based, agent i's at index i - 1), None when empty.
+    """An ``assign=`` field -> the slot of each agent (1-based, agent i's at index i - 1), None when empty.
 
     Raises WireError('range') unless it is exactly ``assign=`` and a comma-separated
     permutation of 1..N (no spaces); whether N is the swarm's size is the receiver's check."""
@@ -576,7 +632,12 @@ class Cmd(_Base):
     @property
     def assignment(self) -> tuple[int, ...] | None:
         """START: the slot of each agent (1-based, agent i's at index i - 1), None without one."""
-        return parse_assignment(self.payload) if self.command == Command.START else None
+        return parse_start_payload(self.payload)[0] if self.command == Command.START else None
+
+    @property
+    def hover_positions(self) -> tuple[tuple[float, ...], ...] | None:
+        """START: where each agent hovers (agent i's at index i - 1), None without ``from=``."""
+        return parse_start_payload(self.payload)[1] if self.command == Command.START else None
 
     def _payload_bytes(self) -> bytes:
         if not isinstance(self.payload, str):
@@ -606,7 +667,7 @@ class Cmd(_Base):
         if self.command == Command.SET_FORMATION and not raw:
             raise WireError("range", "CMD.payload must name a formation for SET_FORMATION")
         if self.command == Command.START:
-            parse_assignment(self.payload)
+            parse_start_payload(self.payload)
 
     def _body(self) -> bytes:
         raw = self._payload_bytes()

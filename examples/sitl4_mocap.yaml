@@ -8,17 +8,18 @@ T: 0.05
 axes: 2
 gains: {k11: -1.0, k12: -1.5, k21: 0.2, k22: 0.4}   # k11 < 0 anchors the formation's centre
 
-agents:                  # spawn points (ENU, m): a line 1 m apart, 2 m south of the circle's centre
-  - {id: 1, name: uav1, initial: {p: [-1.5, -2.0], v: [0.0, 0.0]}}
-  - {id: 2, name: uav2, initial: {p: [-0.5, -2.0], v: [0.0, 0.0]}}
-  - {id: 3, name: uav3, initial: {p: [0.5, -2.0], v: [0.0, 0.0]}}
-  - {id: 4, name: uav4, initial: {p: [1.5, -2.0], v: [0.0, 0.0]}}
+agents:                  # spawn points (ENU, m): a line 1.5 m apart, 2.5 m south of the circle's centre
+  - {id: 1, name: uav1, initial: {p: [-2.25, -2.5], v: [0.0, 0.0]}}
+  - {id: 2, name: uav2, initial: {p: [-0.75, -2.5], v: [0.0, 0.0]}}
+  - {id: 3, name: uav3, initial: {p: [0.75, -2.5], v: [0.0, 0.0]}}
+  - {id: 4, name: uav4, initial: {p: [2.25, -2.5], v: [0.0, 0.0]}}
 
 formation:
   type: circle
   radius: 1.0
   omega: 0.5
   assign: auto           # slots by a minimum-cost assignment from where the agents hover: no crossings
+  entry: 6.0             # s: the formation starts where they hover and is entered along h (no step)
 
 topology:
   graphs:
@@ -48,15 +49,22 @@ safety:
   max_velocity: 1.5
   max_acceleration: 3.0
   geofence: {min: [-5.0, -5.0, 0.0], max: [5.0, 5.0, 3.0]}
-  min_separation: 0.4
+  min_separation: 0.3
 
 vehicle:
   takeoff_altitude: 1.2
   yaw_deg: 90.0          # ENU: facing north, as SIH spawns them (no turn when OFFBOARD starts)
+  hover: offboard        # hover on the daemon's mocap-fed setpoints right after take-off, not in PX4's Hold
+  hold_kp: 1.5
+  hold_ki: 0.3
 
 mocap:
   driver: zenoh
   rate_hz: 100
+  bridge:                # `companion mocap-bridge`: PX4's ground truth as mocap, in one ENU frame
+    source: px4-sitl
+    rate_hz: 100
+    origin: [47.397742, 8.545594, 489.4]   # lat, lon, alt of the frame's origin (SIH's default home)
   velocity_source: vehicle   # EKF2 fuses the poses: its velocity is what PX4 tracks the setpoint with
 
 logging: {level: info, record: true, record_dir: records}

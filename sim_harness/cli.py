@@ -129,11 +129,21 @@ def cmd_sitl(args) -> int:
     except sitl.SitlError as exc:
         print(f"sim-harness: error: {exc}", file=sys.stderr)
         return 2
+    params = {}
+    for kv in args.param:
+        name, sep, value = kv.partition("=")
+        try:
+            params[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            print(f"sim-harness: error: --param {kv!r}: expected NAME=NUMBER", file=sys.stderr)
+            return 2
     results = []
     for r in range(args.runs):
         out = Path(args.out) / f"run{r + 1}" if args.runs > 1 else Path(args.out)
         s = sitl.run(cfg, out, args.duration, px4=str(build_dir), hover=args.hover,
-                     make_figures=not args.no_figures)
+                     make_figures=not args.no_figures, params=params)
         results.append(s)
         df = s.get("Df", {})
         wander = s.get("hover_wander_rms_m", {})
@@ -175,6 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds of the daemons' own hover setpoints before the epoch (default 8)")
     st.add_argument("--runs", type=int, default=1, metavar="N", help="fly the mission N times (default 1)")
     st.add_argument("--px4", metavar="DIR", help="the PX4 build directory (default: $PX4_SITL)")
+    st.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                    help="a PX4 parameter for every instance, over the harness's mocap set (repeatable)")
     st.add_argument("--no-figures", action="store_true")
     st.set_defaults(func=cmd_sitl)
     pp = sub.add_parser("paper", help="reproduce the paper's Section 4 with a report")

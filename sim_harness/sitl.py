@@ -271,8 +271,10 @@ def daemon_log_facts(path: Path) -> dict:
 class SitlSwarm(Swarm):
     """The harness's processes plus the PX4 instances and the mocap bridge; close() ends all."""
 
-    def __init__(self, cfg: SwarmConfig, out: Path, build_dir: Path, origin, spawn: np.ndarray, **kw):
+    def __init__(self, cfg: SwarmConfig, out: Path, build_dir: Path, origin, spawn: np.ndarray,
+                 params: dict[str, float] | None = None, **kw):
         self.build_dir, self.origin, self.spawn = build_dir, origin, spawn
+        self.params = {**MOCAP_PARAMS, **(params or {})}
         super().__init__(cfg, out, keep_vehicles=True, **kw)
         data = derive_sitl_config(cfg, out, self.port, origin)
         self.config_path.write_text(yaml.safe_dump(data, sort_keys=False))
@@ -282,7 +284,7 @@ class SitlSwarm(Swarm):
     def start_px4(self) -> None:
         for m, a in enumerate(self.cfg.agents):
             inst = Px4Instance(self.build_dir, a.id - 1, self.out / "px4" / str(a.id - 1),
-                               enu_to_geodetic(self.spawn[m], self.origin), dict(MOCAP_PARAMS))
+                               enu_to_geodetic(self.spawn[m], self.origin), dict(self.params))
             inst.start()
             self.px4.append(inst)
 
@@ -458,15 +460,16 @@ def write_truth_csv(truth: Truth, path: Path) -> None:
 
 
 def run(cfg: SwarmConfig, out: Path, duration: float, *, px4: str | None = None, hover: float = 8.0,
-        origin=(47.397742, 8.545594, 489.4), make_figures: bool = True) -> dict:
+        origin=(47.397742, 8.545594, 489.4), make_figures: bool = True,
+        params: dict[str, float] | None = None) -> dict:
     """One SITL mission; returns (and writes to DIR/summary.json) its numbers."""
     build_dir = px4_build(px4)
     out.mkdir(parents=True, exist_ok=True)
     spawn = spawn_points(cfg)
-    swarm = SitlSwarm(cfg, out, build_dir, origin, spawn)
+    swarm = SitlSwarm(cfg, out, build_dir, origin, spawn, params)
     truth = Truth(cfg)
     summary: dict = {"config": cfg.swarm, "agents": cfg.n, "duration_s": duration, "px4_build": build_dir.name,
-                     "spawn_enu": spawn.tolist(), "ok": False}
+                     "spawn_enu": spawn.tolist(), "px4_params": swarm.params, "ok": False}
     tl: dict = {}
     try:
         swarm.start()

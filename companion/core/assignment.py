@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Clearance", "assign_slots", "assignment_cost", "entry_clearance", "hungarian"]
+__all__ = ["Clearance", "assign_slots", "assignment_cost", "entry_clearance", "hungarian", "path_clearance"]
 
 
 def hungarian(cost: np.ndarray) -> np.ndarray:
@@ -145,3 +145,18 @@ def entry_clearance(start: np.ndarray, goal: np.ndarray) -> Clearance:
     dist = np.linalg.norm(d0 + s[:, None] * dd, axis=1)
     m = int(np.argmin(dist))
     return Clearance(float(dist[m]), int(i[m]), int(j[m]), float(s[m]))
+
+
+def path_clearance(paths: np.ndarray) -> Clearance:
+    """Minimum distance between any two agents along sampled paths (K, N, D), e.g. h over the
+    entry of a formation; ``s`` is the fraction of the samples at which it occurs."""
+    x = np.asarray(paths, dtype=float)
+    if x.ndim != 3:
+        raise ValueError(f"paths must have shape (K, N, D), got {x.shape}")
+    k, n, _ = x.shape
+    if n < 2 or k < 1:
+        return Clearance(float("inf"), 0, 0, 0.0)
+    i, j = np.triu_indices(n, 1)
+    dist = np.linalg.norm(x[:, i] - x[:, j], axis=2)  # (K, pairs)
+    kk, m = np.unravel_index(int(np.argmin(dist)), dist.shape)
+    return Clearance(float(dist[kk, m]), int(i[m]), int(j[m]), float(kk / max(k - 1, 1)))

@@ -242,3 +242,74 @@ def max_feasibility_defect(formation: Formation, T: float, steps: int, *, exact:
     """max |defect of (10)| over k = 0..steps-1 for a formation."""
     s = sample(formation, np.arange(steps + 1), T, exact=exact)
     return float(np.abs(feasibility_defect(s.hp, s.hv, T)).max())
+
+
+@dataclass(frozen=True)
+class RigidEntry(Formation):
+    """A rigid (rotating) shape entered from ``start``: straight lines in the shape's own rotating frame.
+
+    With R(t) = R_z(rotation_rate t + phase), c the centre and o_i the offsets,
+    q_i(0) = R(0)^T (start_i - c) and w = smootherstep(t / duration):
+
+        h_i(t) = c + R(t) [(1 - w) q_i(0) + w o_i].
+
+    A rotation keeps distances, so any two agents are as far apart as on straight
+    lines from q(0) to o flown at proportional speed: the minimum-sum-of-squares
+    slot assignment keeps them apart (core.assignment), and entry_clearance from
+    the start to the shape at t = 0 is exactly the clearance flown along h."""
+
+    shape: RigidFormation
+    start: np.ndarray
+    duration: float
+
+    @property
+    def n(self) -> int:  # type: ignore[override]
+        return self.shape.n
+
+    @property
+    def dim(self) -> int:  # type: ignore[override]
+        return self.shape.dim
+
+    def positions(self, t):
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        f = self.shape
+        R0 = _rotation_z(np.array([f.phase]), f.dim)[0]
+        q0 = (np.asarray(self.start, dtype=float) - f.center) @ R0  # rows R0^T (start_i - c)
+        w = smootherstep(t / self.duration)[:, None, None]
+        q = (1 - w) * q0 + w * f.offsets
+        R = _rotation_z(f.rotation_rate * t + f.phase, f.dim)
+        return np.einsum("kab,knb->kna", R, q) + f.center
+
+
+def entry(formation: Formation, start: np.ndarray, duration: float) -> Formation:
+    """``formation`` entered from ``start`` (N, D: where each slot's agent hovers at the epoch) over
+    ``duration`` s. A rigid shape (circle, polygon, line, wedge, offsets) is entered on straight lines
+    in its rotating frame (:class:`RigidEntry`); any other (a sequence) by the blend
+    h(t) = (1 - w) start + w h_shape(t), w = smootherstep(t / duration).
+
+    The formation then begins where the agents are (eps(0) = 0 in position), and the way in
+    is h itself, which every agent tracks: the paths an entry check sees are the ones flown,
+    unlike a step into the shape, which protocol (5) closes along its own curves. (10) holds
+    with exact sampling as for any shape."""
+    start = np.array(start, dtype=float)
+    if start.shape != (formation.n, formation.dim):
+        raise ValueError(f"entry start positions must have shape ({formation.n}, {formation.dim}), got {start.shape}")
+    if not duration > 0:
+        raise ValueError(f"entry duration must be > 0 s, got {duration!r}")
+    if isinstance(formation, RigidFormation):
+        return RigidEntry(formation, start, float(duration))
+    # shape 1 starts at (just after) t = 0 and is blended in over ``duration``
+    return FormationSequence((RigidFormation(start), formation), (0.0, 1e-9), transition=float(duration))
+
+
+def entry_from_hover(formation: Formation, hover: np.ndarray, sigma: np.ndarray, duration: float) -> FormationSequence:
+    """:func:`entry` from where each *agent* hovers: agent i (row i of ``hover``, (N, >= D)) takes slot
+    ``sigma[i]``, so slot sigma[i] starts at hover[i]."""
+    hover = np.asarray(hover, dtype=float)
+    n, d = formation.n, formation.dim
+    if hover.ndim != 2 or hover.shape[0] != n or hover.shape[1] < d:
+        raise ValueError(f"{hover.shape[0] if hover.ndim == 2 else '?'} hover positions of "
+                         f"{hover.shape[1] if hover.ndim == 2 else '?'} axes for a formation of {n} agents on {d}")
+    start = np.empty((n, d))
+    start[np.asarray(sigma, dtype=int)] = hover[:, :d]
+    return entry(formation, start, duration)

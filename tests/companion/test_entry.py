@@ -223,3 +223,64 @@ def test_ctl_start_refuses_a_crossing_entry_and_starts_the_assigned_one(tmp_path
         assert all(f"slot {s} (assign=3,4,2,1)" in log for s, log in zip((3, 4, 2, 1), logs))
     finally:
         swarm.close()
+
+
+# ------------------------------------------------------------------ formation.entry: the way in is h itself
+
+
+def entry_config(entry: float = 6.0, assign: str = "auto", **safety):
+    cfg = line_config(assign, k11=-1.0, **safety)
+    return cfg.model_copy(update={"formation": cfg.formation.model_copy(update={"entry": entry})})
+
+
+def test_formation_entry_is_a_whole_formation_key(paper_yaml):
+    from companion.config import ConfigError
+
+    assert parse_config_text(paper_yaml).formation.entry == 0.0  # the paper starts on the shape
+    text = (EXAMPLES / "formation_change.yaml").read_text()
+    with pytest.raises(ConfigError, match="entry belongs to the whole formation"):
+        parse_config_text(text.replace("shape: {type: line", "shape: {entry: 2, type: line", 1), "f.yaml")
+
+
+def test_plan_entry_sends_the_hover_positions_and_checks_the_blended_paths():
+    cfg = entry_config()
+    plan = plan_entry(cfg, hovering(cfg))
+    slots, positions = wire.parse_start_payload(plan.payload)
+    assert slots == plan.slots and positions == tuple(tuple(a.initial.p) for a in cfg.agents)
+    # the blend from the line into the circle keeps them apart, and the check measured h's own paths
+    assert 0.5 < plan.clearance.distance < 1.0, plan.describe()
+
+
+def test_daemons_with_an_entry_start_where_they_hover_and_end_on_their_slots():
+    async def go():
+        cfg = entry_config(entry=6.0, min_separation=0.3)
+        async with Fleet(cfg) as f:
+            await f.takeoff()
+            at_start = {i: d.mocap.latest().position[:2] for i, d in f.daemons.items()}
+            plan = plan_entry(cfg, {i: d.mocap.latest().position for i, d in f.daemons.items()})
+            await f.start(payload=plan.payload)
+            d1 = f.daemons[1]
+            h0 = sample(d1.formation, [0], cfg.T).hp[0]
+            for i, d in f.daemons.items():  # h(0) of each agent's slot is where it hovered: no step at the epoch
+                assert np.linalg.norm(h0[d.slot] - at_start[i]) < 0.02
+            closest = np.inf
+            end = time.time() + 6.0
+            while time.time() < end:
+                closest = min(closest, min_pair_distance(f))
+                await asyncio.sleep(0.02)
+            assert set(f.phases().values()) == {"FORMATION"}
+            # they lag h a little on the lagged plant: 0.67 m measured against 0.89 m along h (0.47 m without an entry)
+            assert closest > 0.7 * plan.clearance.distance, (closest, plan.clearance.distance)
+            assert f.formation_error() < 0.3
+    run(go())
+
+
+def test_a_start_whose_hover_positions_do_not_fit_the_swarm_is_rejected():
+    async def go():
+        cfg = entry_config()
+        async with Fleet(cfg, ids=[1]) as f:
+            await f.takeoff()
+            f.cmd(wire.Command.START, epoch=time.time() + 1.0, payload="from=0,0/1,1")  # two positions, four agents
+            await asyncio.sleep(0.5)
+            assert f.phases()[1] == "HOVER" and f.daemons[1].drops.get("bad_entry") == 1
+    run(go())

@@ -123,6 +123,7 @@ def test_every_row_of_the_table(rule, phase, ev_type):
     if rule.dst is None and not rule.actions and setup and type(setup[-1]) is ev_type:
         setup = ALT_SETUPS[(rule.guard, phase)]
     sm = machine_in(phase, setup)
+    sm.hover_offboard = rule.guard == "hover_offboard"  # the one guard set by construction, not by events
     rules = _first_rule(phase, ev_type)
     if rule.guard is None and rules[0] is not rule:
         # an unguarded row behind guarded ones: reached when their guards fail (the default setup)
@@ -610,3 +611,18 @@ def test_random_event_sequences_never_leave_a_flying_vehicle_without_an_output(s
             assert not sm.is_airborne
         if sm.phase is P.FORMATION:
             assert sm.epoch is not None and math.isfinite(sm.epoch)
+
+
+def test_with_hover_offboard_the_vehicle_hovers_in_offboard_after_take_off():
+    sm = machine_in(P.TAKEOFF)
+    sm.hover_offboard = True
+    tr = fire(sm, ReachedAltitude())
+    assert (tr.target, tr.actions) == (P.HOVER, [Action.START_OFFBOARD])
+    assert sm.expected_modes == {AutopilotMode.OFFBOARD}
+    assert not sm.takeover_suspected(AutopilotMode.HOLD, now_of(sm) + 5.0)  # PX4's hold until OFFBOARD shows
+    assert fire(sm, OffboardRefused("denied")).actions == [Action.AUTOPILOT_HOLD]  # refused: PX4 holds
+
+
+def test_by_default_the_autopilot_hovers_after_take_off():
+    sm = machine_in(P.TAKEOFF)
+    assert fire(sm, ReachedAltitude()).actions == []

@@ -49,7 +49,7 @@ def test_spawn_points_take_the_configs_initial_positions():
     cfg = load_config(SITL_EXAMPLE)
     pts = sitl.spawn_points(cfg)
     assert pts.shape == (4, 3)
-    assert pts[:, :2].tolist() == [[-1.5, -2.0], [-0.5, -2.0], [0.5, -2.0], [1.5, -2.0]]
+    assert pts[:, :2].tolist() == [[-2.25, -2.5], [-0.75, -2.5], [0.75, -2.5], [2.25, -2.5]]
     assert np.all(pts[:, 2] == 0.0)
 
 

@@ -129,3 +129,13 @@ def test_entry_clearance_is_the_minimum_over_the_way(ps, s):
     assert c.distance <= min(pair) + 1e-9
     xc = start + c.s * (goal - start)
     assert np.linalg.norm(xc[c.i] - xc[c.j]) == pytest.approx(c.distance, abs=1e-9)
+
+
+def test_path_clearance_finds_the_closest_pair_along_sampled_paths():
+    from companion.core.assignment import path_clearance
+
+    k = np.linspace(0, 1, 11)[:, None]
+    a = np.hstack([-1 + 2 * k, np.zeros_like(k)])  # left to right along y = 0
+    b = np.hstack([1 - 2 * k, 0.5 + 0 * k])  # right to left along y = 0.5
+    c = path_clearance(np.stack([a, b], axis=1))
+    assert c.distance == pytest.approx(0.5) and (c.i, c.j) == (0, 1) and c.s == pytest.approx(0.5)

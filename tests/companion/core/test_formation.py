@@ -323,3 +323,45 @@ def test_formation_sequence_validates_its_arguments():
         FormationSequence((A, circle(3, 1.0, 1.0)), (0.0, 1.0))
     with pytest.raises(ValueError):
         FormationSequence((A, B), (0.0, 1.0), transition=0.0)
+
+
+def test_entry_starts_at_the_given_positions_and_ends_on_the_shape():
+    from companion.core.formation import circle, entry, feasibility_defect
+
+    shape = circle(4, 1.0, 0.5)
+    start = np.array([[-1.5, -2.0], [-0.5, -2.0], [0.5, -2.0], [1.5, -2.0]])
+    f = entry(shape, start, 4.0)
+    T = 0.05
+    s = sample(f, np.arange(200), T, exact=True)
+    assert np.allclose(s.hp[0], start)
+    assert np.allclose(s.hp[100:], sample(shape, np.arange(100, 200), T, exact=True).hp, atol=1e-12)
+    assert np.abs(feasibility_defect(s.hp, s.hv, T)).max() < 1e-12  # (10) holds through the blend
+
+
+def test_entry_from_hover_puts_each_agent_at_the_head_of_its_slot():
+    from companion.core.formation import circle, entry_from_hover
+
+    shape = circle(3, 1.0, 0.0)
+    hover = np.array([[0.0, 5.0, 1.2], [1.0, 5.0, 1.2], [2.0, 5.0, 1.2]])
+    f = entry_from_hover(shape, hover, np.array([2, 0, 1]), 3.0)
+    h0 = sample(f, [0], 0.05).hp[0]
+    assert np.allclose(h0[2], hover[0, :2]) and np.allclose(h0[0], hover[1, :2]) and np.allclose(h0[1], hover[2, :2])
+    with pytest.raises(ValueError, match="hover positions"):
+        entry_from_hover(shape, hover[:2], np.arange(3), 3.0)
+
+
+def test_a_rigid_entry_keeps_the_straight_line_clearance_of_its_rotating_frame():
+    """Entered on straight lines in the shape's rotating frame, pairs are as far apart as on straight
+    lines from the start to the shape at t = 0: the ground's straight-line check is the flown one."""
+    from companion.core.assignment import entry_clearance, path_clearance
+    from companion.core.formation import circle, entry
+
+    shape = circle(4, 1.0, 0.5)
+    start = np.array([[-1.5, -2.0], [-0.5, -2.0], [0.5, -2.0], [1.5, -2.0]])[[3, 2, 0, 1]]
+    T = 0.05
+    for duration in (2.0, 6.0):
+        f = entry(shape, start, duration)
+        hp = sample(f, np.arange(int(duration / T) + 40), T, exact=True).hp
+        straight = entry_clearance(start, sample(shape, [0], T).hp[0]).distance
+        assert path_clearance(hp).distance == pytest.approx(straight, abs=0.01)
+        assert np.allclose(hp[0], start)
