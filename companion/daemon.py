@@ -52,7 +52,8 @@ from .vehicle.base import AutopilotMode, Vehicle, VehicleError
 log = logging.getLogger("companion")
 
 HEIGHT_P = 1.0  # height hold for axes = 2: v_z = HEIGHT_P (z_ref - z)
-HOLD_I_MAX = 0.3  # m/s: the most the hover's integral term may add
+HOLD_I_MAX = 0.3  # m/s: the most the hover's integral term (and its velocity-bias correction) may add
+HOLD_BIAS_TAU = 0.5  # s: low-pass of the autopilot's velocity-estimate bias the hover corrects
 GROUND_ID = 0  # the ground station's sender id
 GROUND_Z_MAX = 1.5  # m: a ground level measured beyond this before take-off is not trusted
 TAKEOVER_SETTLE = 2.0  # s after a mode command before a different autopilot mode counts as a takeover
@@ -156,6 +157,7 @@ class Daemon:
         self.watchdog: Watchdog | None = None
         self.hold_point: np.ndarray | None = None
         self._hold_integral = np.zeros(3)
+        self._hold_bias = np.zeros(3)
         self.altitude = cfg.vehicle.takeoff_altitude
         self.ground_z = 0.0  # z measured on the ground at the take-off command
         self._arrived = asyncio.Event()
@@ -566,7 +568,8 @@ class Daemon:
                 await self._gather(k, t_tick)
             setpoint, tick_info = self._formation_setpoint(k, p3, v3, now)
         elif out in (S.Output.STREAM_FORMATION, S.Output.STREAM_HOLD) and fresh:
-            setpoint = self._hold_setpoint(p3, latch=vs.mode == AutopilotMode.OFFBOARD)
+            setpoint = self._hold_setpoint(p3, latch=vs.mode == AutopilotMode.OFFBOARD, v3=v3,
+                                           v_vehicle=vs.velocity)
         else:
             self.hold_point = None
         if setpoint is not None:
@@ -652,7 +655,7 @@ class Daemon:
                 "u": u, "neighbours": nb_info, "Df_local": float(np.linalg.norm(eps_i)), "kappa": kappa}
         return (v_sp, a_sp), info
 
-    def _hold_setpoint(self, p3, latch: bool = True):
+    def _hold_setpoint(self, p3, latch: bool = True, v3=None, v_vehicle=None):
         """Hold the point where the autopilot took our setpoints (HOVER in OFFBOARD, or before the
         epoch). Until it does (``latch`` False: PX4 holds on its own, e.g. still settling after its
         take-off), the point follows the vehicle, so that OFFBOARD starts with a still setpoint
@@ -661,12 +664,22 @@ class Daemon:
             self.hold_point = np.array(p3, dtype=float)
             self.hold_point[2] = max(self.hold_point[2], self.ground_z + 0.2)
             self._hold_integral = np.zeros(3)
+            self._hold_bias = np.zeros(3)
         err = self.hold_point - p3
         vc = self.cfg.vehicle
         if vc.hold_ki > 0:  # bounded, so that it cannot wind up to more than HOLD_I_MAX m/s
             self._hold_integral = np.clip(self._hold_integral + self.T * err, -HOLD_I_MAX / vc.hold_ki,
                                           HOLD_I_MAX / vc.hold_ki)
-        return vc.hold_kp * err + vc.hold_ki * self._hold_integral, np.zeros(3)
+        v_sp = vc.hold_kp * err + vc.hold_ki * self._hold_integral
+        if (self.cfg.mocap.velocity_source == "estimator" and v3 is not None and v_vehicle is not None
+                and np.all(np.isfinite(v_vehicle)) and np.all(np.isfinite(v3))):
+            # The autopilot tracks v_sp against its own velocity estimate; what that gets wrong for seconds at a
+            # time (SITL: 0.1 m/s) the mocap velocity shows: command v_sp in the autopilot's belief, low-passed.
+            alpha = self.T / (HOLD_BIAS_TAU + self.T)
+            self._hold_bias = np.clip(self._hold_bias + alpha * ((v_vehicle - v3) - self._hold_bias),
+                                      -HOLD_I_MAX, HOLD_I_MAX)
+            v_sp = v_sp + self._hold_bias
+        return v_sp, np.zeros(3)
 
     # ---------------------------------------------------------- network out
     def _publish_state(self, k, meas_time, p3, v3, mode) -> None:

@@ -65,6 +65,7 @@ mocap:
     source: px4-sitl
     rate_hz: 100
     origin: [47.397742, 8.545594, 489.4]   # lat, lon, alt of the frame's origin (SIH's default home)
-  velocity_source: vehicle   # EKF2 fuses the poses: its velocity is what PX4 tracks the setpoint with
+  velocity_source: estimator # the slope of the poses (the hover then corrects PX4's own velocity estimate)
+  velocity_window: 0.15      # s: SITL's ground truth comes in 1 cm steps (lat/lon in 1e-7 deg)
 
 logging: {level: info, record: true, record_dir: records}
