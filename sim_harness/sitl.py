@@ -209,8 +209,10 @@ def hover_wander(t: np.ndarray, p: np.ndarray, t0: float, t1: float, axes: int =
     return float(np.sqrt(np.mean(np.sum((q - q.mean(axis=0)) ** 2, axis=1))))
 
 
-def truth_on_grid(truth: Truth, ids: list[int], grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Positions and (central-difference) velocities of each agent interpolated on ``grid``: (N, K, 3)."""
+def truth_on_grid(truth: Truth, ids: list[int], grid: np.ndarray, span: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Positions of each agent interpolated on ``grid`` (evenly spaced), and velocities as central
+    differences over +-``span`` grid steps: (N, K, 3). Differences of the raw samples would not do:
+    they arrive with jitter and in 1 cm steps (HIL_STATE_QUATERNION's 1e-7 deg)."""
     P = np.full((len(ids), grid.size, 3), np.nan)
     V = np.full_like(P, np.nan)
     for m, j in enumerate(ids):
@@ -219,10 +221,11 @@ def truth_on_grid(truth: Truth, ids: list[int], grid: np.ndarray) -> tuple[np.nd
             continue
         order = np.argsort(t)
         t, p = t[order], p[order]
-        v = np.gradient(p, t, axis=0)
         for ax in range(3):
             P[m, :, ax] = np.interp(grid, t, p[:, ax], left=np.nan, right=np.nan)
-            V[m, :, ax] = np.interp(grid, t, v[:, ax], left=np.nan, right=np.nan)
+        if grid.size > 2 * span:
+            dt = grid[2 * span:] - grid[:-2 * span]
+            V[m, span:-span] = (P[m, 2 * span:] - P[m, :-2 * span]) / dt[:, None]
     return P, V
 
 

@@ -591,17 +591,23 @@ class MavsdkVehicle(Vehicle):
                  f" (PX4 stamps vision with its arrival time: set EKF2_EV_DELAY to about {advice:.0f} ms)")
 
     # ------------------------------------------------------------ checks
+    async def wait_for_telemetry(self, timeout: float) -> bool:
+        """Until the first health report and battery reading have arrived (True), or ``timeout`` s (False)."""
+        end = time.monotonic() + timeout
+        while True:
+            with self._lock:
+                if self._health is not None and math.isfinite(self._battery):
+                    return True
+            if time.monotonic() >= end:
+                return False
+            await asyncio.sleep(0.05)
+
     async def preflight(self) -> list[tuple[str, bool, str]]:
         """What matters before an offboard mocap flight: (name, ok, detail) per check.
         Reads PX4 parameters; never writes any."""
         self._require_link("preflight")
         report: list[tuple[str, bool, str]] = []
-        end = time.monotonic() + PREFLIGHT_WAIT  # judge health and battery on telemetry, not on its absence
-        while time.monotonic() < end:
-            with self._lock:
-                if self._health is not None and math.isfinite(self._battery):
-                    break
-            await asyncio.sleep(0.05)
+        await self.wait_for_telemetry(PREFLIGHT_WAIT)  # judge health and battery on telemetry, not on its absence
         with self._lock:
             h = self._health
             fresh = self._position_fresh()

@@ -565,3 +565,24 @@ def test_kill_stops_the_motors():
                 await v.close()
 
     run(go())
+
+
+def test_preflight_waits_for_the_first_health_and_battery_telemetry():
+    """Judged on telemetry, not on its absence: a battery that reports 0.2 s after connecting is no
+    'no battery telemetry' failure."""
+    async def go():
+        v = MavsdkVehicle(VehicleConfig(driver="mavsdk"), 1)
+
+        async def arrive():
+            await asyncio.sleep(0.2)
+            with v._lock:
+                v._health, v._battery = object(), 0.9
+
+        task = asyncio.ensure_future(arrive())
+        t0 = time.monotonic()
+        assert await v.wait_for_telemetry(3.0)
+        assert time.monotonic() - t0 >= 0.15  # it waited for the reading
+        await task
+        v2 = MavsdkVehicle(VehicleConfig(driver="mavsdk"), 2)
+        assert not await v2.wait_for_telemetry(0.1)  # none comes: it gives up after the timeout
+    asyncio.run(go())
