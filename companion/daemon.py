@@ -524,9 +524,9 @@ class Daemon:
             else:
                 self._takeover_ticks = 0
         if pose is not None and self.sm.is_airborne:
-            # z from the take-off ground; no floor while PX4's own take-off climbs from it
+            # z from the take-off ground; no floor while PX4's own take-off climbs from it or a landing ends on it
             why = self.geofence.breach(pose.position, ground_z=self.ground_z,
-                                       floor=self.sm.phase != S.Phase.TAKEOFF)
+                                       floor=self.sm.phase in (S.Phase.HOVER, S.Phase.FORMATION, S.Phase.HOLD))
             if why:
                 self._fire(S.GeofenceBreach(why), why)
 

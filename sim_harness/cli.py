@@ -114,7 +114,9 @@ def cmd_swarm(args) -> int:
         return 1
     print(f"swarm of {cfg.n} daemons flew {args.duration:g} s of formation; exit codes {info['exit_codes']}; "
           f"records in {out / 'records'}")
-    return 0 if all(c == 0 for c in info["exit_codes"].values()) else 1
+    for j, fs in info["failsafes"].items():
+        print(f"sim-harness: agent {j} had a failsafe: {fs[0][:200]}", file=sys.stderr)
+    return 0 if all(c == 0 for c in info["exit_codes"].values()) and not info["failsafes"] else 1
 
 
 def cmd_sitl(args) -> int:

@@ -35,7 +35,6 @@ import csv
 import json
 import math
 import os
-import re
 import shutil
 import signal
 import subprocess
@@ -51,7 +50,7 @@ from companion.config import SwarmConfig
 from companion.core.formation import sample
 from companion.scenario import build
 
-from .swarm import Swarm, _wait_port, in_mode
+from .swarm import Swarm, _wait_port, daemon_log_facts, failsafes_of, in_mode
 
 AIRFRAME = "10040"  # sihsim_quadx
 SIM_MODEL = "sihsim_quadx"
@@ -245,30 +244,6 @@ def formation_errors(cfg: SwarmConfig, truth: Truth, epoch: float, t_end: float,
     epr, evr = ep - ep.mean(axis=0), ev - ev.mean(axis=0)
     dfr = np.sqrt(np.sum(epr ** 2, axis=(0, 2)) + np.sum(evr ** 2, axis=(0, 2)))
     return kappa * cfg.T, df, dfr, P, hp
-
-
-_EXIT = re.compile(r"exit: (\{.*\})\s*$")
-_TRANSITION = re.compile(r"transition: (\S+ -> \S+: .*)$")
-
-
-def daemon_log_facts(path: Path) -> dict:
-    """The exit summary (timing) and the transitions a daemon logged."""
-    facts: dict = {"transitions": [], "exit": None}
-    try:
-        text = path.read_text(errors="replace")
-    except OSError:
-        return facts
-    for line in text.splitlines():
-        m = _TRANSITION.search(line)
-        if m:
-            facts["transitions"].append(m.group(1)[:300])
-        m = _EXIT.search(line)
-        if m:
-            try:
-                facts["exit"] = json.loads(m.group(1))
-            except ValueError:
-                pass
-    return facts
 
 
 class SitlSwarm(Swarm):
@@ -495,9 +470,7 @@ def run(cfg: SwarmConfig, out: Path, duration: float, *, px4: str | None = None,
     facts = {a.id: daemon_log_facts(out / f"agent{a.id}.log") for a in cfg.agents}
     summary["transitions"] = {j: f["transitions"] for j, f in facts.items()}
     summary["timing"] = {j: (f["exit"] or {}) for j, f in facts.items()}
-    failsafes = {j: [t for t in tr if "HOLD ->" in t or "FAILSAFE" in t or "STANDDOWN" in t]
-                 for j, tr in summary["transitions"].items()}
-    summary["failsafes"] = {j: f for j, f in failsafes.items() if f}
+    summary["failsafes"] = failsafes_of(summary["transitions"])
     summary["ok"] = summary["ok"] and not summary["failsafes"] and all(
         c == 0 for c in summary.get("exit_codes", {}).values())
     write_truth_csv(truth, out / "truth.csv")

@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -204,6 +205,38 @@ async def mission(swarm: Swarm, duration: float, *, lead: float = 2.0, timeout: 
     return {"epoch": epoch, "k0": int(epoch / swarm.cfg.T + 1e-9), "elapsed": time.time() - t0}
 
 
+_EXIT = re.compile(r"exit: (\{.*\})\s*$")
+_TRANSITION = re.compile(r"transition: (\S+ -> \S+: .*)$")
+
+
+def daemon_log_facts(path: Path) -> dict:
+    """The exit summary (timing) and the transitions a daemon logged."""
+    facts: dict = {"transitions": [], "exit": None}
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return facts
+    for line in text.splitlines():
+        m = _TRANSITION.search(line)
+        if m:
+            facts["transitions"].append(m.group(1)[:300])
+        m = _EXIT.search(line)
+        if m:
+            try:
+                facts["exit"] = json.loads(m.group(1))
+            except ValueError:
+                pass
+    return facts
+
+
+def failsafes_of(transitions: dict) -> dict:
+    """Per agent, the logged transitions into or out of a failsafe (HOLD, FAILSAFE_LAND, STANDDOWN);
+    only agents that had one."""
+    out = {j: [t for t in tr if any(f"{p} ->" in t or f"-> {p}" in t for p in ("HOLD", "FAILSAFE_LAND", "STANDDOWN"))]
+           for j, tr in transitions.items()}
+    return {j: f for j, f in out.items() if f}
+
+
 def run(cfg: SwarmConfig, out: Path, duration: float, figures: bool = True) -> dict:
     swarm = Swarm(cfg, out)
     try:
@@ -214,6 +247,8 @@ def run(cfg: SwarmConfig, out: Path, duration: float, figures: bool = True) -> d
     finally:
         swarm.close()
     info["exit_codes"] = codes
+    info["failsafes"] = failsafes_of({a.id: daemon_log_facts(out / f"agent{a.id}.log")["transitions"]
+                                      for a in cfg.agents})
     if figures and swarm.records():
         from companion.plot import plot_records
 

@@ -58,3 +58,13 @@ def test_paper_command_meets_every_target(tmp_path):
     assert "all targets met" in report and "| NO |" not in report
     for d in ("exact", "literal", "realistic"):
         assert (tmp_path / d / "summary.json").exists()
+
+
+def test_swarm_failsafes_are_read_from_the_daemon_logs(tmp_path):
+    from sim_harness.swarm import daemon_log_facts, failsafes_of
+
+    log = tmp_path / "agent2.log"
+    log.write_text("x INFO companion[2]: transition: TAKEOFF -> HOVER: ReachedAltitude in TAKEOFF\n"
+                   "x INFO companion[2]: transition: FORMATION -> HOLD: SeparationViolation in FORMATION\n")
+    facts = {1: [], 2: daemon_log_facts(log)["transitions"]}
+    assert failsafes_of(facts) == {2: ["FORMATION -> HOLD: SeparationViolation in FORMATION"]}
