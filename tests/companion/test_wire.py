@@ -867,3 +867,20 @@ def test_the_largest_assignment_that_fits_the_payload():
     decode(Cmd, make_start(text).encode())
     with pytest.raises(WireError, match="bytes"):
         make_start(wire.format_assignment(range(1, 283))).encode()
+
+
+def test_start_carries_hover_positions_for_the_entry():
+    text = wire.format_start_payload([2, 1], [(-1.5, -2.0), (0.25, -2.0)])
+    assert text == "assign=2,1;from=-1.50,-2.00/0.25,-2.00"
+    msg = decode(Cmd, make_start(text).encode())
+    assert msg.assignment == (2, 1) and msg.hover_positions == ((-1.5, -2.0), (0.25, -2.0))
+    only = decode(Cmd, make_start("from=1,2,1.2/3,4,1.2").encode())
+    assert only.assignment is None and only.hover_positions == ((1.0, 2.0, 1.2), (3.0, 4.0, 1.2))
+
+
+@pytest.mark.parametrize("payload", ["from=1,2/3", "from=nan,1/2,2", "from=1,2/3,4,5", "from=inf,0", "from=1e5,0",
+                                     "assign=1,2;from=1,2", "from=1,2;assign=1", "from=1, 2", "from=", "a;b;c"])
+def test_a_start_with_bad_hover_positions_is_rejected(payload):
+    assert reason_of(raw_start(payload.encode())) == "range"
+    with pytest.raises(WireError):
+        make_start(payload).encode()

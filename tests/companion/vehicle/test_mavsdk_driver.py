@@ -586,3 +586,66 @@ def test_preflight_waits_for_the_first_health_and_battery_telemetry():
         v2 = MavsdkVehicle(VehicleConfig(driver="mavsdk"), 2)
         assert not await v2.wait_for_telemetry(0.1)  # none comes: it gives up after the timeout
     asyncio.run(go())
+
+
+class RecordingDirect:
+    def __init__(self):
+        self.sent = []
+
+    def send_message(self, msg):
+        self.sent.append(msg)
+
+
+class FakeRawSystem:
+    def get_system_id(self):
+        return 3
+
+
+def test_the_ekf_origin_goes_out_as_set_gps_global_origin_in_mavlink_units():
+    import json as _json
+
+    from companion.config import EkfOrigin
+
+    v = MavsdkVehicle(VehicleConfig(driver="mavsdk", ekf_origin=EkfOrigin(latitude=47.5, longitude=8.25,
+                                                                          altitude=400.0)), 3, clock=lambda: 12.5)
+    v._direct, v._raw = RecordingDirect(), FakeRawSystem()
+    assert v.send_ekf_origin() and v.origin_sent == 1
+    (msg,) = v._direct.sent
+    assert msg.message_name == "SET_GPS_GLOBAL_ORIGIN" and msg.target_system_id == 3
+    assert _json.loads(msg.fields_json) == {"target_system": 3, "latitude": 475000000, "longitude": 82500000,
+                                            "altitude": 400000, "time_usec": 12500000}
+    v._direct = None
+    assert not v.send_ekf_origin()  # no plugin: nothing sent, nothing raised
+
+
+def test_the_ekf_origin_is_sent_once_vision_is_fused_and_until_a_global_position_arrives(monkeypatch):
+    """Only with poses forwarded and a valid local position for ekf_origin.delay; again while no
+    GLOBAL_POSITION_INT comes; never once one does."""
+    from types import SimpleNamespace
+
+    from companion.config import EkfOrigin
+    from companion.vehicle import mavsdk_driver as M
+
+    monkeypatch.setattr(M, "ORIGIN_RETRY", 0.3)
+
+    async def go():
+        v = MavsdkVehicle(VehicleConfig(driver="mavsdk", ekf_origin=EkfOrigin(delay=1.0)), 1)
+        v._direct, v._raw = RecordingDirect(), FakeRawSystem()
+        v._health = SimpleNamespace(is_local_position_ok=True, is_global_position_ok=False)
+        task = asyncio.ensure_future(v._origin_monitor())
+        try:
+            await asyncio.sleep(0.8)
+            assert v.origin_sent == 0  # no pose forwarded yet: vision fusion cannot have started
+            v.mocap_sent = 1
+            t_fused = time.monotonic()
+            await until(lambda: v.origin_sent >= 1, 5.0, "the first origin")
+            assert time.monotonic() - t_fused >= 1.0  # not before the local position was valid for delay
+            await until(lambda: v.origin_sent >= 2, 5.0, "the origin again")  # no global position came
+            with v._lock:
+                v._last_global_rx = time.monotonic() + 100.0  # GLOBAL_POSITION_INT from now on
+            sent = v.origin_sent
+            await asyncio.sleep(0.8)
+            assert v.origin_sent == sent
+        finally:
+            task.cancel()
+    asyncio.run(go())
