@@ -53,7 +53,7 @@ log = logging.getLogger("companion")
 
 HEIGHT_P = 1.0  # height hold for axes = 2: v_z = HEIGHT_P (z_ref - z)
 HOLD_I_MAX = 0.3  # m/s: the most the hover's integral term (and its velocity-bias correction) may add
-HOLD_BIAS_TAU = 0.5  # s: low-pass of the autopilot's velocity-estimate bias the hover corrects
+HOLD_BIAS_TAU = 0.1  # s: low-pass of the autopilot's velocity-estimate bias the hover corrects
 GROUND_ID = 0  # the ground station's sender id
 GROUND_Z_MAX = 1.5  # m: a ground level measured beyond this before take-off is not trusted
 TAKEOVER_SETTLE = 2.0  # s after a mode command before a different autopilot mode counts as a takeover

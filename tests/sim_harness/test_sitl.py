@@ -100,7 +100,8 @@ def test_four_sih_instances_fly_the_mocap_path_mission(tmp_path):
     cfg = load_config(SITL_EXAMPLE)
     s = sitl.run(cfg, tmp_path / "sitl", 40.0, make_figures=False)
     assert s["ok"], json.dumps({k: s.get(k) for k in ("error", "failsafes", "exit_codes")})
-    # what stock SIH gives (README): hover 0.07-0.14 m rms, Df mean about 1 (the 0.05 m is not met)
-    assert all(w < 0.2 for w in s["hover_wander_rms_m"].values()), s["hover_wander_rms_m"]
+    # what stock SIH gave in 5 runs (README): hover 0.038-0.084 m rms (median 0.048), Df mean 0.83-0.95
+    assert all(w < 0.12 for w in s["hover_wander_rms_m"].values()), s["hover_wander_rms_m"]
+    assert np.median(list(s["hover_wander_rms_m"].values())) < 0.07, s["hover_wander_rms_m"]
     assert s["Df"]["mean"] < 1.5 and s["Df"]["max"] < 4.0, s["Df"]
     assert all(n > 100 * 60 * 0.8 for n in s["samples"].values())  # the truth kept coming at ~100 Hz
