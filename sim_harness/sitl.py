@@ -50,7 +50,7 @@ from companion.config import SwarmConfig
 from companion.core.formation import sample
 from companion.scenario import build
 
-from .swarm import Swarm, _wait_port, daemon_log_facts, failsafes_of, in_mode
+from .swarm import Swarm, daemon_log_facts, failsafes_of, in_mode
 
 AIRFRAME = "10040"  # sihsim_quadx
 SIM_MODEL = "sihsim_quadx"
@@ -268,18 +268,14 @@ class SitlSwarm(Swarm):
 
     def start(self, ids=None) -> None:
         self.start_px4()
-        log = open(self.out / "router.log", "w")
-        self._logs.append(log)
-        self.router = subprocess.Popen([self.python, "-m", "companion.transport.router", "--listen",
-                                        f"tcp/127.0.0.1:{self.port}"], stdout=log, stderr=subprocess.STDOUT,
-                                       env=self.env)
-        _wait_port(self.port, 10.0)
+        super().start(ids)
+
+    def start_ground(self) -> None:
+        """The mocap bridge (px4-sitl source), after the router and before the daemons."""
         blog = open(self.out / "bridge.log", "w")
         self._logs.append(blog)
         self.bridge = subprocess.Popen([self.python, "-m", "companion.cli", "mocap-bridge", "--config",
                                         str(self.config_path)], stdout=blog, stderr=subprocess.STDOUT, env=self.env)
-        for i in ids or [a.id for a in self.cfg.agents]:
-            self.start_agent(i)
 
     async def start_command(self, epoch: float) -> dict:
         """START as ``companion ctl start`` sends it: the way in planned from where the agents hover

@@ -103,8 +103,12 @@ class Swarm:
                                         f"tcp/127.0.0.1:{self.port}"], stdout=log, stderr=subprocess.STDOUT,
                                        env=self.env)
         _wait_port(self.port, 10.0)
+        self.start_ground()
         for i in ids or [a.id for a in self.cfg.agents]:
             self.start_agent(i)
+
+    def start_ground(self) -> None:
+        """What else the ground runs once the router is up, before the daemons (nothing here)."""
 
     def start_agent(self, i: int) -> subprocess.Popen:
         log = open(self.out / f"agent{i}.log", "w")
