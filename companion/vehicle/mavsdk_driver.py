@@ -62,6 +62,7 @@ import math
 import re
 import threading
 import time
+from collections import deque
 from typing import Callable
 
 import numpy as np
@@ -270,7 +271,7 @@ class MavsdkVehicle(Vehicle):
         self.safe_setpoints = 0
         self.origin_sent = 0
         self._direct = None  # MavlinkDirect plugin: SET_GPS_GLOBAL_ORIGIN
-        self._mocap_latency: list[float] = []  # s, swarm clock: capture -> handed to MAVSDK
+        self._mocap_latency: deque[float] = deque(maxlen=1000)  # s, swarm clock: capture -> handed to MAVSDK
         # parameters: name -> (original value, kind) of what we changed
         self._changed: dict[str, tuple[float, str]] = {}
 
@@ -548,7 +549,11 @@ class MavsdkVehicle(Vehicle):
             if not reported and len(self._mocap_latency) >= LATENCY_REPORT_AFTER:
                 reported = True
                 await self._report_mocap_latency()
-            if h is None or self.mocap_sent == 0 or attempts >= ORIGIN_ATTEMPTS:
+            if attempts >= ORIGIN_ATTEMPTS:
+                if reported:
+                    return  # nothing left to do
+                continue
+            if h is None or self.mocap_sent == 0:
                 continue
             if h.is_global_position_ok or now - self._last_global_rx < 1.0:
                 if attempts:
@@ -573,7 +578,7 @@ class MavsdkVehicle(Vehicle):
 
     def mocap_latency(self) -> dict[str, float]:
         """Capture -> handed to MAVSDK (s, swarm clock) of the forwarded poses so far: p50, p95, n."""
-        lat = np.asarray(self._mocap_latency[-1000:], dtype=float)
+        lat = np.asarray(self._mocap_latency, dtype=float)
         if lat.size == 0:
             return {"n": 0, "p50": math.nan, "p95": math.nan}
         return {"n": int(lat.size), "p50": float(np.percentile(lat, 50)), "p95": float(np.percentile(lat, 95))}
@@ -978,8 +983,6 @@ class MavsdkVehicle(Vehicle):
         self.mocap_sent += 1
         if pose.meas_time > 0:
             self._mocap_latency.append(self.clock() - pose.meas_time)
-            if len(self._mocap_latency) > 2000:
-                del self._mocap_latency[:1000]
         return True
 
 
