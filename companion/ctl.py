@@ -27,7 +27,7 @@ import numpy as np
 from . import keys, wire
 from .config import SwarmConfig
 from .core.assignment import Clearance, assign_slots, entry_clearance, path_clearance
-from .core.formation import entry_from_hover, sample
+from .core.formation import entry_from_hover, sample, started_formation
 from .scenario import build
 
 GROUND = 0
@@ -172,13 +172,11 @@ class SwarmView:
             self.k0 = math.floor(msg.epoch / self.cfg.T + 1e-9)
             slots = msg.assignment
             self.sigma = np.arange(self.cfg.n) if slots is None or len(slots) != self.cfg.n else np.array(slots) - 1
-            self.formation = self.sc.formation
-            if msg.hover_positions is not None and self.cfg.formation.entry > 0:
-                try:  # the formation the daemons fly: entered from where they hovered
-                    self.formation = entry_from_hover(self.sc.formation, np.array(msg.hover_positions), self.sigma,
-                                                      self.cfg.formation.entry)
-                except ValueError:
-                    pass
+            try:  # the formation the daemons fly: entered from where they hovered
+                self.formation = started_formation(self.sc.formation, msg.hover_positions, self.sigma,
+                                                   self.cfg.formation.entry)
+            except ValueError:  # the daemons reject such a START too
+                self.formation = self.sc.formation
 
     def formation_error(self) -> float | None:
         """Df over the agents' newest states (each at its own sample), when the start is known."""

@@ -40,7 +40,7 @@ from . import keys, wire
 from . import statemachine as S
 from .clock import SwarmClock, Ticker
 from .config import SwarmConfig
-from .core.formation import Formation, FormationSequence, entry_from_hover, sample
+from .core.formation import Formation, FormationSequence, sample, started_formation
 from .core.protocol import agent_input
 from .estimator import VelocityEstimator
 from .neighbours import NeighbourTable
@@ -290,13 +290,10 @@ class Daemon:
         self._arrived.set()
 
     def _on_cmd(self, key: str, payload: bytes, recv_time: float) -> None:
-        msg, reason = wire.safe_decode(wire.Kind.CMD, payload, now=recv_time, drops=self.drops)
+        # say what was wrong, e.g. a START whose assign= is not a permutation
+        msg, _reason, detail = wire.safe_decode_detail(wire.Kind.CMD, payload, now=recv_time, drops=self.drops)
         if msg is None:
-            try:  # say what was wrong, e.g. a START whose assign= is not a permutation
-                wire.decode(wire.Kind.CMD, payload, now=recv_time)
-            except Exception as exc:  # noqa: BLE001
-                reason = str(exc)
-            log.warning("command dropped: %s", reason)
+            log.warning("command dropped: %s", detail)
             return
         if msg.sender != GROUND_ID:
             self.drops.record("cmd_not_from_ground")
@@ -380,14 +377,10 @@ class Daemon:
         """The formation a START flies: with ``formation.entry`` > 0 and the hover positions the
         ground sent, it begins where the agents hover and blends into the shape (eq. (10) still
         holds); otherwise the shape itself. ValueError if the positions do not fit the swarm."""
-        shape = self.sc.formation
-        if self.cfg.formation.entry <= 0:
-            return shape
-        if positions is None:
+        if self.cfg.formation.entry > 0 and positions is None:
             log.warning("START without hover positions (from=): formation.entry is %g s, but the formation "
                         "starts on the shape", self.cfg.formation.entry)
-            return shape
-        return entry_from_hover(shape, np.array(positions, dtype=float), sigma, self.cfg.formation.entry)
+        return started_formation(self.sc.formation, positions, sigma, self.cfg.formation.entry)
 
     def _post(self, event, detail: str) -> None:
         self._pending.append((event, detail))

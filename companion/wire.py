@@ -74,6 +74,7 @@ __all__ = [
     "decode",
     "format_assignment",
     "format_start_payload",
+    "safe_decode_detail",
     "parse_start_payload",
     "parse_assignment",
     "safe_decode",
@@ -997,20 +998,31 @@ def safe_decode(kind_or_any: KindSpec, data: bytes, *, expected_id: int | None =
     """Like :func:`decode` but never raises for any input: returns
     ``(message, None)`` or ``(None, reason)``. When ``drops`` is given, each
     rejection is recorded there under its reason."""
+    msg, reason, _detail = safe_decode_detail(kind_or_any, data, expected_id=expected_id, now=now,
+                                              future_tolerance=future_tolerance, drops=drops)
+    return msg, reason
+
+
+def safe_decode_detail(kind_or_any: KindSpec, data: bytes, *, expected_id: int | None = None,
+                       now: float | None = None,
+                       future_tolerance: float = DEFAULT_FUTURE_TOLERANCE_S,
+                       drops: DropCounter | None = None) -> tuple[Message | None, str | None, str | None]:
+    """:func:`safe_decode` with the rejection's text too (for a log line): ``(message, None, None)``
+    or ``(None, reason, detail)``; one decode, never raises."""
     try:
         msg = decode(kind_or_any, data, expected_id=expected_id, now=now,
                      future_tolerance=future_tolerance)
-        return msg, None
+        return msg, None, None
     except WireError as exc:
-        reason = exc.reason
-    except struct.error:
-        reason = "short"
-    except TypeError:
-        reason = "type"
+        reason, detail = exc.reason, str(exc)
+    except struct.error as exc:
+        reason, detail = "short", f"short: {exc}"
+    except TypeError as exc:
+        reason, detail = "type", f"type: {exc}"
     except Exception:  # noqa: BLE001 - the contract is "never raises"
         _log.debug("unexpected error decoding %d bytes", len(data) if hasattr(data, "__len__") else -1,
                    exc_info=True)
-        reason = "internal"
+        reason = detail = "internal"
     if drops is not None:
         drops.record(reason)
-    return None, reason
+    return None, reason, detail

@@ -313,3 +313,11 @@ def entry_from_hover(formation: Formation, hover: np.ndarray, sigma: np.ndarray,
     start = np.empty((n, d))
     start[np.asarray(sigma, dtype=int)] = hover[:, :d]
     return entry(formation, start, duration)
+
+
+def started_formation(formation: Formation, hover, sigma: np.ndarray, duration: float) -> Formation:
+    """The formation a START flies: ``formation`` entered from where the agents hover (:func:`entry_from_hover`)
+    when ``duration`` > 0 and the START gave the hover positions, else ``formation`` itself."""
+    if duration <= 0 or hover is None:
+        return formation
+    return entry_from_hover(formation, np.asarray(hover, dtype=float), sigma, duration)
