@@ -388,6 +388,30 @@ class LoggingConfig(Strict):
     record_dir: str = "records"
 
 
+class ControlConfig(Strict):
+    """How u_i reaches the vehicle (docs/control.md).
+
+    direct: u_i from the measured state, v_sp = v_i + T u_i, a_ff = u_i (the paper's protocol as written;
+    the vehicle's lag sits inside the formation loop). reference: protocol (5) runs on an internal double
+    integrator r_i that the vehicle tracks with (R1)-(R2) of companion.core.reference, anchored to the
+    measured state (R3)."""
+
+    mode: Literal["direct", "reference"] = "direct"
+    kp: NonNeg = Field(1.0, description="1/s: (R1) position gain on p_r + shift v_r - p")
+    ki: NonNeg = Field(0.0, description="1/s^2: (R1) integral gain")
+    lead: float = Field(0.0, ge=0, le=2, description="s: (R1) velocity feed-forward preview, v_r + lead u")
+    shift: float = Field(0.0, ge=0, le=1, description="s: the tracked point is r(t + shift)")
+    ff: float = Field(1.2, ge=0, le=5, description="(R2) acceleration feed-forward gain (1 + MPC_XY_VEL_D_ACC)")
+    jerk: float = Field(0.25, ge=0, le=2, description="s: (R2) jerk feed-forward (the attitude time constant)")
+    anchor: Positive = Field(0.5, description="m and m/s: (R3) the most the reference may lead the vehicle")
+    i_max: NonNeg = Field(0.3, description="m/s: the most the integral term may add")
+
+    def tracking(self):
+        from .core.reference import Tracking
+        return Tracking(kp=self.kp, ki=self.ki, lead=self.lead, shift=self.shift, ff=self.ff, jerk=self.jerk,
+                        anchor=self.anchor, i_max=self.i_max)
+
+
 class SimConfig(Strict):
     duration: Positive = Field(40.0, description="seconds")
     plant: Literal["ideal", "realistic"] = "ideal"
@@ -409,6 +433,7 @@ class SwarmConfig(Strict):
     transport: TransportConfig = TransportConfig()
     vehicle: VehicleConfig = VehicleConfig()
     mocap: MocapConfig = MocapConfig()
+    control: ControlConfig = ControlConfig()
     logging: LoggingConfig = LoggingConfig()
     sim: SimConfig = SimConfig()
 

@@ -42,6 +42,7 @@ from .clock import SwarmClock, Ticker
 from .config import SwarmConfig
 from .core.formation import Formation, FormationSequence, sample, started_formation
 from .core.protocol import agent_input
+from .core.reference import anchor, reference_step, tracking_setpoint
 from .estimator import VelocityEstimator
 from .neighbours import NeighbourTable
 from .safety import Geofence, MocapStatus, MocapWatch, SeparationMonitor, clamp_setpoint
@@ -158,6 +159,9 @@ class Daemon:
         self.hold_point: np.ndarray | None = None
         self._hold_integral = np.zeros(3)
         self._hold_bias = np.zeros(3)
+        self.tracking = cfg.control.tracking()
+        self._ref: tuple[np.ndarray, np.ndarray] | None = None  # control.mode reference: r_i = (p_r, v_r)
+        self._ref_integral = np.zeros(self.dim)
         self.altitude = cfg.vehicle.takeoff_altitude
         self.ground_z = 0.0  # z measured on the ground at the take-off command
         self._arrived = asyncio.Event()
@@ -559,12 +563,14 @@ class Daemon:
         if out == S.Output.STREAM_FORMATION and fresh and self.k0 is not None and k >= self.k0:
             if self.gather > 0:
                 await self._gather(k, t_tick)
-            setpoint, tick_info = self._formation_setpoint(k, p3, v3, now)
+            setpoint, tick_info = self._formation_setpoint(k, p3, v3, now, vs.velocity)
         elif out in (S.Output.STREAM_FORMATION, S.Output.STREAM_HOLD) and fresh:
             setpoint = self._hold_setpoint(p3, latch=vs.mode == AutopilotMode.OFFBOARD, v3=v3,
                                            v_vehicle=vs.velocity)
+            self._ref = None
         else:
             self.hold_point = None
+            self._ref = None
         if setpoint is not None:
             v_sp, a_sp = setpoint
             v_sp, a_sp, clamped = clamp_setpoint(v_sp, a_sp, self.cfg.safety)
@@ -607,12 +613,23 @@ class Daemon:
             except asyncio.TimeoutError:
                 return
 
-    def _formation_setpoint(self, k: int, p3, v3, now: float):
-        """Protocol (5) for this agent at sample k (formation sample kappa = k - k0)."""
+    def _formation_setpoint(self, k: int, p3, v3, now: float, v_vehicle=None):
+        """Protocol (5) for this agent at sample k (formation sample kappa = k - k0).
+
+        control.mode direct: eps_i from the measured state, v_sp = v_i + T u_i. reference: eps_i from the
+        reference r_i, which the vehicle tracks (companion.core.reference, (R1)-(R3))."""
         d = self.dim
         kappa = k - self.k0
         hp, hv, ha = self._h(kappa)
-        eps_i = np.stack([p3[:d] - hp[self.slot], v3[:d] - hv[self.slot]])
+        reference = self.cfg.control.mode == "reference"
+        if reference:
+            if self._ref is None:
+                self._ref = (p3[:d].copy(), v3[:d].copy())
+                self._ref_integral = np.zeros(d)
+            r_p, r_v, pulled = anchor(self._ref[0], self._ref[1], p3[:d], v3[:d], self.tracking.anchor)
+            eps_i = np.stack([r_p - hp[self.slot], r_v - hv[self.slot]])
+        else:
+            eps_i = np.stack([p3[:d] - hp[self.slot], v3[:d] - hv[self.slot]])
         edges = self.neighbours.edges(k, self._in_neighbours(kappa), now)
         used = [e for e in edges if e.used]
         eps_n, a = [], []
@@ -632,8 +649,17 @@ class Daemon:
         self._last_u = u
         v_sp = np.zeros(3)
         a_sp = np.zeros(3)
-        v_sp[:d] = v3[:d] + self.T * u
-        a_sp[:d] = u
+        ref_info = None
+        if reference:
+            jerk = (self._h(kappa + 1)[2][self.slot] - ha[self.slot]) / self.T
+            v_sp[:d], a_sp[:d], self._ref_integral = tracking_setpoint(
+                r_p, r_v, u, jerk, p3[:d], self._ref_integral, self.T, self.tracking)
+            v_sp += self._velocity_bias(v3, v_vehicle)
+            ref_info = {"p": r_p, "v": r_v, "anchored": bool(np.any(pulled))}
+            self._ref = reference_step(r_p, r_v, u, self.T)
+        else:
+            v_sp[:d] = v3[:d] + self.T * u
+            a_sp[:d] = u
         if d == 2:
             v_sp[2] = HEIGHT_P * (self.ground_z + self.altitude - p3[2])
         positions = {j: q[:d] for j, q in self.neighbours.positions(now).items()}
@@ -646,6 +672,8 @@ class Daemon:
         info = {"h": {"p": hp[self.slot], "v": hv[self.slot], "a": ha[self.slot]}, "slot": self.slot + 1,
                 "eps": {"p": eps_i[0], "v": eps_i[1]},
                 "u": u, "neighbours": nb_info, "Df_local": float(np.linalg.norm(eps_i)), "kappa": kappa}
+        if ref_info is not None:
+            info["ref"] = ref_info
         return (v_sp, a_sp), info
 
     def _hold_setpoint(self, p3, latch: bool = True, v3=None, v_vehicle=None):
@@ -664,15 +692,19 @@ class Daemon:
             self._hold_integral = np.clip(self._hold_integral + self.T * err, -HOLD_I_MAX / vc.hold_ki,
                                           HOLD_I_MAX / vc.hold_ki)
         v_sp = vc.hold_kp * err + vc.hold_ki * self._hold_integral
+        return v_sp + self._velocity_bias(v3, v_vehicle), np.zeros(3)
+
+    def _velocity_bias(self, v3, v_vehicle) -> np.ndarray:
+        """The autopilot tracks v_sp against its own velocity estimate; what that gets wrong for seconds at a
+        time (SITL: 0.1 m/s) the mocap velocity shows: command v_sp in the autopilot's belief, low-passed
+        (only with velocities from our own mocap estimator; zero otherwise)."""
         if (self.cfg.mocap.velocity_source == "estimator" and v3 is not None and v_vehicle is not None
                 and np.all(np.isfinite(v_vehicle)) and np.all(np.isfinite(v3))):
-            # The autopilot tracks v_sp against its own velocity estimate; what that gets wrong for seconds at a
-            # time (SITL: 0.1 m/s) the mocap velocity shows: command v_sp in the autopilot's belief, low-passed.
             alpha = self.T / (HOLD_BIAS_TAU + self.T)
             self._hold_bias = np.clip(self._hold_bias + alpha * ((v_vehicle - v3) - self._hold_bias),
                                       -HOLD_I_MAX, HOLD_I_MAX)
-            v_sp = v_sp + self._hold_bias
-        return v_sp, np.zeros(3)
+            return self._hold_bias
+        return np.zeros(3)
 
     # ---------------------------------------------------------- network out
     def _publish_state(self, k, meas_time, p3, v3, mode) -> None:

@@ -118,6 +118,10 @@ TICK_SCHEMA = {
             "p": _vec("m"), "v": _vec("m/s"),
         }),
         "u": _vec("m/s^2, formation input u_i(k), per control axis"),
+        "ref": _obj("control.mode reference: the reference r_i(k) the vehicle tracks, per control axis", {
+            "p": _vec("m, p_r"), "v": _vec("m/s, v_r"),
+            "anchored": {"type": "boolean", "description": "(R3) pulled the reference back to the vehicle"},
+        }),
         "setpoint": _obj("setpoint sent to the autopilot", {
             "v": _vec("m/s, ENU velocity [x, y, z]"),
             "a": _vec("m/s^2, ENU acceleration [x, y, z]; null when velocity only"),

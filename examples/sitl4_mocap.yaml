@@ -58,6 +58,13 @@ vehicle:
   hold_kp: 1.5
   hold_ki: 0.3
 
+control:                 # protocol (5) on an internal reference the vehicle tracks (docs/control.md)
+  mode: reference
+  kp: 1.5
+  ki: 0.3
+  ff: 1.2
+  jerk: 0.25
+
 mocap:
   driver: zenoh
   rate_hz: 100

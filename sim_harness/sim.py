@@ -16,6 +16,7 @@ import numpy as np
 
 from companion.core.formation import sample
 from companion.core.protocol import EdgeSet, ErrorHistory, protocol_input
+from companion.core.reference import Tracking, anchor, reference_step, tracking_setpoint
 from companion.scenario import Scenario
 
 from .plants import DoubleIntegrator, Multirotor, MultirotorParams
@@ -48,14 +49,22 @@ class SimResult:
 
 def simulate(sc: Scenario, steps: int, *, plant: str = "ideal", params: MultirotorParams | None = None,
              seed: int = 0, record: bool = True, progress: Callable[[int], None] | None = None,
-             limits: tuple[float, float] | None = None) -> SimResult:
+             limits: tuple[float, float] | None = None, control: str = "direct",
+             tracking: Tracking | None = None) -> SimResult:
     """Run ``steps`` samples of the closed loop.
 
     plant: "ideal" (eq. 1) or "realistic" (sim_harness.plants.Multirotor).
     record: keep full trajectories (False keeps only Df, for benchmarks).
     limits: optional (max velocity, max acceleration) clamps on the setpoint.
     progress: called with the number of samples done, every CHUNK samples.
+    control: "direct" (u from the measured state, v_sp = v + T u: the paper's
+    protocol as written) or "reference" (protocol (5) on an internal double
+    integrator that the vehicle tracks, companion.core.reference). On the
+    ideal plant the two are the same.
     """
+    if control not in ("direct", "reference"):
+        raise ValueError(f"unknown control mode {control!r}: expected 'direct' or 'reference'")
+    tr = tracking or Tracking()
     n, d, T = sc.n, sc.dim, sc.T
     edge_sets = [EdgeSet.from_adjacency(g.A, sc.tau, sc.tau_max) for g in sc.schedule.graphs]
     dropped = sorted({(int(i) + 1, int(j) + 1, int(sc.tau[i, j])) for g in sc.schedule.graphs
@@ -87,6 +96,10 @@ def simulate(sc: Scenario, steps: int, *, plant: str = "ideal", params: Multirot
     meas_p, meas_v = (p, v) if vehicle is None else vehicle.measure(rng)
     eps = np.stack([meas_p - hs.hp[0], meas_v - hs.hv[0]], axis=1)
     hist = ErrorHistory(eps, sc.tau_max)
+    use_ref = control == "reference" and vehicle is not None
+    if use_ref:
+        r_p, r_v = meas_p.copy(), meas_v.copy()
+        integral = np.zeros_like(r_p)
     for k in range(steps):
         if k - c0 >= CHUNK:
             c0 = k
@@ -98,7 +111,12 @@ def simulate(sc: Scenario, steps: int, *, plant: str = "ideal", params: Multirot
         if record:
             P[k], V[k], HP[k], HV[k] = p, v, hs.hp[j], hs.hv[j]
         e = edge_sets[graph_of_k[k]]
-        u = protocol_input(hist.current, hs.ha[j], hist.delayed(e), e.edge_i, e.a, sc.gains)
+        if use_ref:
+            r_p, r_v, _ = anchor(r_p, r_v, meas_p, meas_v, tr.anchor)
+            own = np.stack([r_p - hs.hp[j], r_v - hs.hv[j]], axis=1)
+        else:
+            own = hist.current
+        u = protocol_input(own, hs.ha[j], hist.delayed(e), e.edge_i, e.a, sc.gains)
         if limits is not None:
             u = _clamp_norm(u, limits[1])
         if record:
@@ -107,10 +125,15 @@ def simulate(sc: Scenario, steps: int, *, plant: str = "ideal", params: Multirot
             p, v = ideal.step(p, v, u)
             meas_p, meas_v = p, v
         else:
-            v_sp = meas_v + T * u  # velocity the double integrator would reach at k+1
+            if use_ref:
+                v_sp, u_ff, integral = tracking_setpoint(r_p, r_v, u, (hs.ha[j + 1] - hs.ha[j]) / T, meas_p,
+                                                         integral, T, tr)
+                r_p, r_v = reference_step(r_p, r_v, u, T)
+            else:
+                v_sp, u_ff = meas_v + T * u, u  # velocity the double integrator would reach at k+1
             if limits is not None:
                 v_sp = _clamp_norm(v_sp, limits[0])
-            vehicle.step(v_sp, u)
+            vehicle.step(v_sp, u_ff)
             p, v = vehicle.p.copy(), vehicle.v.copy()
             meas_p, meas_v = vehicle.measure(rng)
         hist.push(np.stack([meas_p - hs.hp[j + 1], meas_v - hs.hv[j + 1]], axis=1))

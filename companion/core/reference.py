@@ -1,0 +1,111 @@
+"""Lag-aware formation control: protocol (5) on an internal reference that the vehicle tracks.
+
+Protocol (5) is designed for the double integrator (1), which takes u_i at
+once. A multirotor under PX4 does not: its velocity loop and attitude lag
+delay the achieved acceleration by a few hundred ms, and with the input
+computed from the *measured* state that lag sits inside the formation loop
+(``control.mode: direct``). At the paper's k11 = -5 the loop goes unstable.
+
+``control.mode: reference`` moves the lag out of the loop. Each agent keeps
+a reference state r_i = [p_r, v_r] that is exactly the double integrator (1)
+driven by protocol (5):
+
+    eps_i^r(k) = r_i(k) - h_i(k)
+    u_i(k)     = K1 eps_i^r(k) + h_ia(k) + K2 sum_j a_ij (eps_j(k - tau_ij) - eps_i^r(k))     (5)
+    r_i(k+1)   = [p_r + T v_r, v_r + T u_i]                                                   (1)
+
+eps_j is what neighbour j published (its measured state, delayed by tau_ij).
+Agent i's own K1 term, the stiff one, runs on r_i and sees no vehicle lag;
+only the weak K2 coupling closes through the neighbours' real vehicles.
+
+The vehicle tracks r_i with velocity + acceleration setpoints (PX4's own
+velocity loop runs inside; the position loop is ours, on mocap):
+
+    v_sp = v_r + lead u_i + kp (p_r - p_i) + ki sum T (p_r - p_i)       (R1)
+    a_ff = ff u_i + jerk j_i                                            (R2)
+
+(R2) inverts the vehicle's velocity loop: PX4's velocity PID subtracts
+D times the measured acceleration (MPC_XY_VEL_D_ACC), so ff = 1 + D gives
+back u_i, and the attitude lag (time constant tau_a) is undone by leading
+the acceleration by its derivative, the jerk j_i = (h_ia(k+1) - h_ia(k)) / T
+of the formation (known ahead; the reference's own jerk would carry the
+neighbours' noise): jerk = tau_a. ``lead`` instead previews the velocity
+setpoint, v_r(t + lead) ~ v_r + lead u_i, for a vehicle whose loop is not
+known. ``Tracking.for_vehicle`` derives ff and jerk from a plant's
+parameters (fitted to PX4 by ``sim-harness fit``).
+
+The reference stays anchored to the vehicle: after each step p_r is pulled
+back to within ``anchor`` metres of the measured position and v_r to within
+``anchor`` (m/s) of the measured velocity (R3). A vehicle that cannot follow
+(a wall, wind, a saturated motor) therefore never leaves a reference running
+away ahead of it, and what the neighbours see (the measured state) is never
+far from what the agent is steering to.
+
+Pure functions over numpy arrays of shape (N, D) (or (D,) for one agent):
+no IO, no clocks. The daemon and the simulator call the same ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """Gains of the tracking law (R1)-(R3)."""
+
+    kp: float = 1.5       # 1/s, position error -> velocity setpoint
+    ki: float = 0.3       # 1/s^2, integral of the position error
+    lead: float = 0.0     # s, velocity feed-forward preview
+    shift: float = 0.0    # s, time shift of the tracked point: r(t + shift) ~ [p_r + shift v_r, v_r + shift u]
+    ff: float = 1.2       # acceleration feed-forward gain, 1 + MPC_XY_VEL_D_ACC
+    jerk: float = 0.25    # s, jerk feed-forward, the vehicle's attitude time constant
+    anchor: float = 0.5   # m (and m/s), largest reference-vehicle gap (R3)
+    i_max: float = 0.3    # m/s, the most the integral may add
+
+    @classmethod
+    def for_vehicle(cls, vel_d_acc: float, attitude_time_constant: float, **kw) -> "Tracking":
+        """(R2) inverting a vehicle with velocity D gain ``vel_d_acc`` and attitude lag ``attitude_time_constant``."""
+        return cls(ff=1.0 + vel_d_acc, jerk=attitude_time_constant, **kw)
+
+
+def reference_step(p_r: np.ndarray, v_r: np.ndarray, u: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray]:
+    """r(k+1) of model (1) under u(k)."""
+    return p_r + T * v_r, v_r + T * u
+
+
+def anchor(p_r: np.ndarray, v_r: np.ndarray, p: np.ndarray, v: np.ndarray, radius: float
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(R3): project p_r onto the ball of ``radius`` around p, and v_r around v.
+
+    Returns (p_r, v_r, pulled) with pulled a boolean per agent (True where
+    the reference had to be moved).
+    """
+    def project(x, c):
+        gap = x - c
+        norm = np.linalg.norm(gap, axis=-1, keepdims=True)
+        over = norm > radius
+        scale = np.where(over, radius / np.maximum(norm, 1e-300), 1.0)
+        return c + gap * scale, over[..., 0]
+    p_out, pp = project(np.asarray(p_r, dtype=float), np.asarray(p, dtype=float))
+    v_out, pv = project(np.asarray(v_r, dtype=float), np.asarray(v, dtype=float))
+    return p_out, v_out, pp | pv
+
+
+def tracking_setpoint(p_r: np.ndarray, v_r: np.ndarray, u: np.ndarray, j: np.ndarray, p: np.ndarray,
+                      integral: np.ndarray, T: float, tr: Tracking) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(R1), (R2): the velocity and acceleration setpoints that make the vehicle track r.
+
+    ``j`` is the formation jerk (h_ia(k+1) - h_ia(k)) / T.
+    ``integral`` is the running sum of T (p_r - p), bounded so the integral
+    term adds at most ``tr.i_max``; the updated sum is returned.
+    Returns (v_sp, a_ff, integral).
+    """
+    err = p_r + tr.shift * v_r - p
+    if tr.ki > 0:
+        lim = tr.i_max / tr.ki
+        integral = np.clip(integral + T * err, -lim, lim)
+    v_sp = v_r + (tr.lead + tr.shift) * u + tr.kp * err + tr.ki * integral
+    return v_sp, tr.ff * u + tr.jerk * j, integral
