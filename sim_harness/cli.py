@@ -46,7 +46,8 @@ def run_one(cfg: SwarmConfig, out: Path, *, figures: bool = True, show_progress:
     sc = build(cfg)
     steps = int(round(cfg.sim.duration / cfg.T))
     limits = (cfg.safety.max_velocity, cfg.safety.max_acceleration) if cfg.sim.apply_safety else None
-    kwargs = dict(plant=cfg.sim.plant, params=cfg.sim.realistic, seed=cfg.sim.seed, limits=limits)
+    kwargs = dict(plant=cfg.sim.plant, params=cfg.sim.realistic, seed=cfg.sim.seed, limits=limits,
+                  control=cfg.control.mode, tracking=cfg.control.tracking())
     if show_progress and sys.stderr.isatty() and steps * sc.n > 20000:
         from rich.progress import Progress
 
@@ -161,6 +162,37 @@ def cmd_sitl(args) -> int:
     return 0 if all(s["ok"] for s in results) else 1
 
 
+def cmd_fit(args) -> int:
+    import yaml
+
+    from companion.record import RecordError
+
+    from .fit import FitError, fit
+
+    missing = [p for p in args.records if not Path(p).is_file()]
+    if missing:
+        print(f"sim-harness: error: no such record: {missing[0]}", file=sys.stderr)
+        return 2
+    try:
+        res = fit(args.records, window=args.window, max_delay=args.max_delay)
+    except (FitError, RecordError) as exc:
+        print(f"sim-harness: error: {exc}", file=sys.stderr)
+        return 2
+    print("\n".join(res.lines()))
+    p = res.params
+    print(f"control (reference mode, (R2) inverting this vehicle): ff: {1 + p.vel_d_acc:.2f}, "
+          f"jerk: {p.attitude_time_constant:.2f}")
+    if args.out:
+        fields = {name: round(float(getattr(p, name)), 4) for name in
+                  ("attitude_time_constant", "vel_p_acc", "vel_d_acc", "vel_i_acc")}
+        Path(args.out).write_text(
+            f"# sim-harness fit of {len(args.records)} record(s): position rms {res.rms * 100:.1f} cm over "
+            f"{res.windows} windows of {args.window:g} s (stock parameters: {res.rms_default * 100:.1f} cm)\n"
+            + yaml.safe_dump(fields, sort_keys=False), encoding="utf-8")
+        print(f"wrote {args.out} (use it as sim.realistic, or with companion check --plant FILE)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sim-harness", description="Simulate a companion swarm in one process.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
@@ -191,6 +223,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a PX4 parameter for every instance, over the harness's mocap set (repeatable)")
     st.add_argument("--no-figures", action="store_true")
     st.set_defaults(func=cmd_sitl)
+    ft = sub.add_parser("fit", help="fit the realistic plant to flight records (.mcap) and print its parameters")
+    ft.add_argument("records", nargs="+", metavar="RECORD")
+    ft.add_argument("--window", type=float, default=2.0, metavar="S", help="seconds per fitted window (default 2)")
+    ft.add_argument("--max-delay", type=int, default=3, metavar="N",
+                    help="largest setpoint delay tried, ticks (default 3)")
+    ft.add_argument("--out", metavar="FILE", help="write the fitted parameters as YAML")
+    ft.set_defaults(func=cmd_fit)
     pp = sub.add_parser("paper", help="reproduce the paper's Section 4 with a report")
     pp.add_argument("--out", required=True, metavar="DIR")
     pp.set_defaults(func=cmd_paper)

@@ -21,7 +21,8 @@ only the weak K2 coupling closes through the neighbours' real vehicles.
 The vehicle tracks r_i with velocity + acceleration setpoints (PX4's own
 velocity loop runs inside; the position loop is ours, on mocap):
 
-    v_sp = v_r + lead u_i + kp (p_r - p_i) + ki sum T (p_r - p_i)       (R1)
+    v_sp = v_r + (lead + s) u_i + kp e_i + ki sum T e_i                 (R1)
+    e_i  = p_r + s v_r + s^2 u_i / 2 - p_i
     a_ff = ff u_i + jerk j_i                                            (R2)
 
 (R2) inverts the vehicle's velocity loop: PX4's velocity PID subtracts
@@ -32,7 +33,10 @@ of the formation (known ahead; the reference's own jerk would carry the
 neighbours' noise): jerk = tau_a. ``lead`` instead previews the velocity
 setpoint, v_r(t + lead) ~ v_r + lead u_i, for a vehicle whose loop is not
 known. ``Tracking.for_vehicle`` derives ff and jerk from a plant's
-parameters (fitted to PX4 by ``sim-harness fit``).
+parameters (fitted to PX4 by ``sim-harness fit``). ``shift`` s makes the
+vehicle track r(t + s) instead of r(t): the lag a vehicle shows beyond the
+model (PX4 SITL: about 0.45 s along the track) is taken out by tracking
+that far ahead.
 
 The reference stays anchored to the vehicle: after each step p_r is pulled
 back to within ``anchor`` metres of the measured position and v_r to within
@@ -59,7 +63,7 @@ class Tracking:
     kp: float = 1.5       # 1/s, position error -> velocity setpoint
     ki: float = 0.3       # 1/s^2, integral of the position error
     lead: float = 0.0     # s, velocity feed-forward preview
-    shift: float = 0.0    # s, time shift of the tracked point: r(t + shift) ~ [p_r + shift v_r, v_r + shift u]
+    shift: float = 0.0    # s, the tracked point is r(t + shift) ~ [p_r + shift v_r + shift^2 u / 2, v_r + shift u]
     ff: float = 1.2       # acceleration feed-forward gain, 1 + MPC_XY_VEL_D_ACC
     jerk: float = 0.25    # s, jerk feed-forward, the vehicle's attitude time constant
     anchor: float = 0.5   # m (and m/s), largest reference-vehicle gap (R3)
@@ -103,7 +107,7 @@ def tracking_setpoint(p_r: np.ndarray, v_r: np.ndarray, u: np.ndarray, j: np.nda
     term adds at most ``tr.i_max``; the updated sum is returned.
     Returns (v_sp, a_ff, integral).
     """
-    err = p_r + tr.shift * v_r - p
+    err = p_r + tr.shift * v_r + 0.5 * tr.shift ** 2 * u - p
     if tr.ki > 0:
         lim = tr.i_max / tr.ki
         integral = np.clip(integral + T * err, -lim, lim)

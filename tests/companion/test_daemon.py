@@ -393,3 +393,23 @@ def test_a_daemon_started_with_the_vehicle_in_the_air_holds_and_can_land_it():
             f.cmd(wire.Command.LAND)
             await f.until(lambda: not v.state().in_air and not v.state().armed, 10, "landed")
     run(go())
+
+
+def test_reference_mode_flies_the_formation_on_the_realistic_vehicle_and_records_the_reference():
+    async def go():
+        cfg = make_config()
+        cfg = cfg.model_copy(update={
+            "vehicle": cfg.vehicle.model_copy(update={"plant": "realistic"}),
+            "control": cfg.control.model_copy(update={"mode": "reference"}),
+        })
+        async with Fleet(cfg) as f:
+            await f.takeoff()
+            await f.start()
+            df0 = f.formation_error()
+            await asyncio.sleep(8.0)
+            assert f.formation_error() < 0.4 * df0  # real-time ticks on a shared machine: not the simulator's 0.02
+            d1 = f.daemons[1]
+            r_p, r_v = d1._ref
+            p = d1.mocap.latest().position[:2]
+            assert np.linalg.norm(r_p - p) <= cfg.control.anchor + 1e-9  # (R3)
+    run(go())

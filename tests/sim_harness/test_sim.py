@@ -97,3 +97,32 @@ def test_safety_limits_clamp_the_input(paper_yaml):
 def test_unknown_plant_is_rejected(paper_yaml):
     with pytest.raises(ValueError, match="unknown plant"):
         _run(paper_yaml, steps=1, plant="warp")
+
+
+def test_reference_mode_holds_the_paper_gains_that_direct_mode_loses_on_the_realistic_plant():
+    from companion.config import load_config
+    from companion.core.reference import Tracking
+    from companion.scenario import build
+    from tests.conftest import EXAMPLES
+
+    cfg = load_config(EXAMPLES / "paper_section4.yaml")
+    cfg = cfg.model_copy(update={"formation": cfg.formation.model_copy(update={"omega": 0.5})})
+    sc = build(cfg)
+    steps = int(30 / sc.T)
+    last = int(10 / sc.T)
+    direct = simulate(sc, steps, plant="realistic", control="direct", record=False)
+    ref = simulate(sc, steps, plant="realistic", control="reference", record=False,
+                   tracking=Tracking(kp=1.0, ki=0.0, ff=1.2, jerk=0.25))
+    assert direct.Df[-last:].max() > 1.0  # k11 = -5 with the vehicle's lag in the loop
+    assert ref.Df[-last:].max() < 0.05
+
+
+def test_reference_mode_on_the_ideal_plant_is_the_paper_reproduction():
+    from companion.config import load_config
+    from companion.scenario import build
+    from tests.conftest import EXAMPLES
+
+    sc = build(load_config(EXAMPLES / "paper_section4.yaml"))
+    a = simulate(sc, 200, plant="ideal", control="direct")
+    b = simulate(sc, 200, plant="ideal", control="reference")
+    assert np.array_equal(a.Df, b.Df)

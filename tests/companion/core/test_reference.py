@@ -1,0 +1,69 @@
+"""companion.core.reference: the lag-aware tracking law (R1)-(R3)."""
+
+import numpy as np
+import pytest
+
+from companion.core.reference import Tracking, anchor, reference_step, tracking_setpoint
+
+
+def test_reference_step_is_the_double_integrator_of_model_1():
+    p, v = reference_step(np.array([1.0, 2.0]), np.array([0.5, -1.0]), np.array([2.0, 4.0]), 0.05)
+    assert p == pytest.approx([1.025, 1.95])
+    assert v == pytest.approx([0.6, -0.8])
+
+
+def test_anchor_leaves_a_reference_within_the_radius_alone():
+    p_r, v_r, pulled = anchor(np.array([[0.1, 0.0]]), np.array([[0.0, 0.2]]), np.zeros((1, 2)), np.zeros((1, 2)), 0.5)
+    assert p_r[0] == pytest.approx([0.1, 0.0]) and v_r[0] == pytest.approx([0.0, 0.2])
+    assert not pulled.any()
+
+
+def test_anchor_pulls_a_runaway_reference_back_to_the_radius():
+    p_r, v_r, pulled = anchor(np.array([[3.0, 4.0]]), np.array([[0.0, 0.0]]), np.zeros((1, 2)), np.zeros((1, 2)), 0.5)
+    assert np.linalg.norm(p_r) == pytest.approx(0.5)
+    assert p_r[0] == pytest.approx([0.3, 0.4])  # along the gap
+    assert pulled.all()
+
+
+def test_anchor_bounds_the_velocity_gap_too():
+    _, v_r, pulled = anchor(np.zeros(2), np.array([0.0, 2.0]), np.zeros(2), np.array([0.0, 0.5]), 0.5)
+    assert v_r == pytest.approx([0.0, 1.0])
+    assert bool(pulled)
+
+
+def test_tracking_setpoint_on_the_reference_is_the_feed_forward_alone():
+    tr = Tracking(kp=1.5, ki=0.3, ff=1.2, jerk=0.25)
+    v_sp, a_ff, integral = tracking_setpoint(np.array([1.0, 0.0]), np.array([0.0, 0.5]), np.array([-0.25, 0.0]),
+                                             np.array([0.0, -0.125]), np.array([1.0, 0.0]), np.zeros(2), 0.05, tr)
+    assert v_sp == pytest.approx([0.0, 0.5])
+    assert a_ff == pytest.approx([1.2 * -0.25, 0.25 * -0.125])
+    assert integral == pytest.approx([0.0, 0.0])
+
+
+def test_tracking_setpoint_steers_back_to_the_reference():
+    tr = Tracking(kp=2.0, ki=0.0)
+    v_sp, _, _ = tracking_setpoint(np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2), np.array([0.1, -0.2]),
+                                   np.zeros(2), 0.05, tr)
+    assert v_sp == pytest.approx([-0.2, 0.4])
+
+
+def test_tracking_integral_is_bounded_by_i_max():
+    tr = Tracking(kp=0.0, ki=0.5, i_max=0.3)
+    integral = np.zeros(2)
+    for _ in range(1000):
+        v_sp, _, integral = tracking_setpoint(np.array([1.0, 0.0]), np.zeros(2), np.zeros(2), np.zeros(2),
+                                              np.zeros(2), integral, 0.05, tr)
+    assert v_sp == pytest.approx([0.3, 0.0])
+
+
+def test_shift_tracks_the_reference_ahead_in_time():
+    tr = Tracking(kp=1.0, ki=0.0, shift=0.1, ff=1.0, jerk=0.0)
+    v_sp, _, _ = tracking_setpoint(np.zeros(2), np.array([1.0, 0.0]), np.array([0.0, 2.0]), np.zeros(2),
+                                   np.zeros(2), np.zeros(2), 0.05, tr)
+    # r(t + 0.1) = [0.1, 0.01], [1, 0.2]: v_sp = v + shift u + kp (p_r + shift v_r + shift^2 u / 2 - p)
+    assert v_sp == pytest.approx([1.0 + 0.1, 0.2 + 0.01])
+
+
+def test_for_vehicle_inverts_the_velocity_d_term_and_the_attitude_lag():
+    tr = Tracking.for_vehicle(vel_d_acc=0.58, attitude_time_constant=0.15, kp=1.0)
+    assert (tr.ff, tr.jerk, tr.kp) == pytest.approx((1.58, 0.15, 1.0))

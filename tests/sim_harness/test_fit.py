@@ -1,0 +1,68 @@
+"""sim_harness.fit and `sim-harness fit`: the plant's parameters recovered from flight records."""
+
+import numpy as np
+import pytest
+
+from companion.record import FlightRecorder
+from sim_harness.cli import main
+from sim_harness.fit import FitError, fit
+from sim_harness.plants import Multirotor, MultirotorParams
+
+T = 0.05
+TRUE = dict(attitude_time_constant=0.15, vel_p_acc=1.2, vel_d_acc=0.5, vel_i_acc=0.2)
+
+
+def _record(path, params: MultirotorParams, seconds: float = 40.0, mode: str = "FORMATION", seed: int = 1):
+    """A record of a vehicle flown on a mix of velocity steps and a circle's feed-forward."""
+    rng = np.random.default_rng(seed)
+    plant = Multirotor(params, T=T, n_agents=1, dim=2)
+    plant.reset(np.zeros((1, 2)), np.zeros((1, 2)))
+    rec = FlightRecorder(path, agent_id=1, swarm="fit", T=T, axes=2, threaded=False)
+    v_step = np.zeros(2)
+    for k in range(int(seconds / T)):
+        t = k * T
+        if k % 30 == 0:
+            v_step = rng.uniform(-0.5, 0.5, 2)
+        w = 0.8
+        v_sp = v_step + 0.5 * np.array([-np.sin(w * t), np.cos(w * t)])
+        a_sp = 0.5 * w * np.array([-np.cos(w * t), -np.sin(w * t)])
+        p = plant.p[0]
+        rec.tick(k=k, t=t, mode=mode, own={"p": [*p, 1.2], "v": [*plant.v[0], 0.0]},
+                 vehicle={"p": [*p, 1.2], "v": [*plant.v[0], 0.0], "mode": "offboard"},
+                 setpoint={"v": [*v_sp, 0.0], "a": [*a_sp, 0.0], "clamped": False})
+        plant.step(v_sp[None], a_sp[None])
+    rec.close()
+    return path
+
+
+def test_fit_recovers_the_parameters_that_made_the_record(tmp_path):
+    params = MultirotorParams(mocap_noise_std=0.0, velocity_noise_std=0.0, mocap_latency=0.0, **TRUE)
+    res = fit([_record(tmp_path / "a.mcap", params)], max_delay=0)
+    for name in ("attitude_time_constant", "vel_p_acc", "vel_d_acc"):  # vel_i_acc is weakly identified
+        value = TRUE[name]
+        # each window starts the velocity integrator and the attitude lag at rest, so the fit is not exact
+        assert getattr(res.params, name) == pytest.approx(value, rel=0.2, abs=0.05), name
+    assert res.rms < 0.005
+    assert res.rms_default > 5 * res.rms
+
+
+def test_fit_refuses_records_without_offboard_flight(tmp_path):
+    path = _record(tmp_path / "a.mcap", MultirotorParams(), seconds=5.0, mode="TAKEOFF")
+    with pytest.raises(FitError, match="no 2 s stretch of OFFBOARD flight"):
+        fit([path])
+
+
+def test_fit_command_prints_and_writes_the_fitted_parameters(tmp_path, capsys):
+    params = MultirotorParams(mocap_noise_std=0.0, velocity_noise_std=0.0, mocap_latency=0.0, **TRUE)
+    path = _record(tmp_path / "a.mcap", params, seconds=20.0)
+    out = tmp_path / "plant.yaml"
+    assert main(["fit", str(path), "--max-delay", "0", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "attitude_time_constant: 0.1" in text and "fit error" in text
+    fitted = MultirotorParams.model_validate(__import__("yaml").safe_load(out.read_text()))
+    assert fitted.vel_p_acc == pytest.approx(TRUE["vel_p_acc"], rel=0.15)
+
+
+def test_fit_command_names_a_missing_record(tmp_path, capsys):
+    assert main(["fit", str(tmp_path / "nope.mcap")]) == 2
+    assert "no such record" in capsys.readouterr().err
