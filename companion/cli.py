@@ -5,7 +5,8 @@
     companion plot RECORD... --out DIR   the paper's figures from flight records
     companion config schema              print the swarm.yaml JSON Schema
     companion config check FILE          validate a swarm.yaml (exit 0 ok, 2 bad)
-    companion check --config FILE        Theorem 1, (10) and the numerical verdict (exit 0 pass, 1 fail)
+    companion check --config FILE        Theorem 1, (10), the numerical verdict and physical feasibility
+                                         (exit 0 pass, 1 fail)
     companion mocap-bridge --config FILE the ground's mocap bridge: poses -> MOCAP on <prefix>/mocap/<id>
 
 Exit status 2 means the input (arguments or config) is unusable; the error
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 import numpy as np
@@ -105,15 +107,20 @@ def check_report(cfg) -> tuple[dict, list[str], bool]:
                      f"{r.suggestion_numeric.rho_period:.6g})")
     entry, entry_warnings = entry_report(cfg, sc)
     lines += entry
-    lines += [f"WARNING: {w}" for w in r.warnings + entry_warnings]
-    if r.passed:
+    physical, phys_lines, phys_reasons, phys_warnings = physical_report(cfg, sc)
+    lines += phys_lines
+    warnings = r.warnings + entry_warnings + phys_warnings
+    reasons = r.reasons + phys_reasons
+    passed = r.passed and not phys_reasons
+    lines += [f"WARNING: {w}" for w in warnings]
+    if passed:
         verdict = ("PASS: Theorem 1 holds" if r.theorem1_holds and nv.stable else
                    "PASS: Theorem 1 does not apply, but the numerical check finds the system stable")
         lines.append(verdict)
     else:
-        lines += [f"FAIL: {reason}" for reason in r.reasons]
+        lines += [f"FAIL: {reason}" for reason in reasons]
     data = {
-        "passed": r.passed,
+        "passed": passed,
         "d_max": r.d_max,
         "theorem1": {"holds": r.theorem1_holds, "conditions": [c.__dict__ for c in r.theorem1]},
         "spanning_tree_window": mu,
@@ -121,10 +128,94 @@ def check_report(cfg) -> tuple[dict, list[str], bool]:
         "feasible": r.feasible,
         "numeric": {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in nv.as_dict().items()},
         "suggestion": None if r.suggestion is None else r.suggestion.__dict__,
-        "reasons": r.reasons,
-        "warnings": r.warnings + entry_warnings,
+        "physical": physical,
+        "reasons": reasons,
+        "warnings": warnings,
     }
-    return data, lines, r.passed
+    return data, lines, passed
+
+
+_QUANTITY = {  # Peaks field -> (safety key, unit, format)
+    "velocity": ("safety.max_velocity", "m/s", ".2f"),
+    "vertical_velocity": ("safety.max_vertical_velocity", "m/s", ".2f"),
+    "acceleration": ("safety.max_acceleration", "m/s^2", ".2f"),
+    "tilt_deg": ("safety.max_tilt_deg", "deg", ".1f"),
+}
+
+
+def _window_name(cfg, w) -> str:
+    f = cfg.formation
+    if w.kind == "entry":
+        return f"formation.entry ({f.entry:g} s from agents[].initial into the {f.type})"
+    if w.kind == "step":
+        return f"formation.steps[{w.index}]: {f.steps[w.index].shape.type}"
+    if w.kind == "transition":
+        return (f"formation.steps[{w.index - 1}] -> [{w.index}]: {f.steps[w.index - 1].shape.type} -> "
+                f"{f.steps[w.index].shape.type}")
+    return f"formation: {f.type}"
+
+
+def _needs(name: str, c, e) -> str:
+    """'formation: circle needs 9.84 m/s^2 (tilt 45.1 deg) but safety.max_tilt_deg is 45.0'."""
+    from .core import feasibility as FE
+
+    key, unit, fmt = _QUANTITY[e.quantity]
+    p = c.peaks
+    if e.quantity == "tilt_deg":
+        a_hor = FE.G * math.tan(math.radians(p.tilt_deg))  # the horizontal acceleration that tilt is for
+        need = f"{a_hor:.2f} m/s^2 (tilt {p.tilt_deg:.1f} deg)"
+    elif e.quantity == "vertical_velocity":
+        need = f"{e.needed:{fmt}} {unit} vertically"
+    else:
+        need = f"{e.needed:{fmt}} {unit}"
+    limit = f"{e.limit:.1f}" if unit == "deg" else f"{e.limit:g} {unit}"
+    return f"{name} needs {need} but {key} is {limit}"
+
+
+def physical_report(cfg, sc) -> tuple[dict, list[str], list[str], list[str]]:
+    """Peak velocity, acceleration and tilt of each formation the config flies against safety.max_*
+    (core.feasibility): (json-able dict, text lines, failure reasons, warnings)."""
+    from .core import feasibility as FE
+    from .core.assignment import assign_slots
+    from .core.formation import entry_from_hover, sample
+
+    s = cfg.safety
+    limits = FE.Limits(max_velocity=s.max_velocity, max_acceleration=s.max_acceleration, max_tilt_deg=s.max_tilt_deg,
+                       max_vertical_velocity=s.max_vertical_velocity if sc.dim == 3 else float("inf"))
+    lines = [f"Physical feasibility (not (10): the motion h_i asks of every agent, sampled as flown; "
+             f"tilt = atan(a_hor / g), g = {FE.G:g} m/s^2):"]
+    entry = None
+    if cfg.formation.entry > 0:
+        if any(a.initial is not None for a in cfg.agents):
+            slots = sample(sc.formation, [0], sc.T, exact=sc.exact).hp[0]
+            perm = assign_slots(sc.p0, slots) if cfg.formation.assign == "auto" else np.arange(sc.n)
+            entry = (entry_from_hover(sc.formation, sc.p0, perm, cfg.formation.entry), cfg.formation.entry)
+        else:
+            lines.append("  note: formation.entry starts where the agents hover at START; give agents[].initial "
+                         "to check the way in")
+    checks = FE.check_windows(FE.windows(sc.formation, cfg.sim.duration, entry), sc.T, limits, exact=sc.exact)
+    reasons, warnings, rows = [], [], []
+    for c in checks:
+        name, p = _window_name(cfg, c.window), c.peaks
+        vz = f", vertical velocity {p.vertical_velocity:.2f} m/s (limit {limits.max_vertical_velocity:g})" \
+            if sc.dim == 3 else ""
+        lines.append(f"  [{'ok' if c.feasible else 'FAIL'}] {name}, t = {c.window.t0:g}-{c.window.t1:g} s: "
+                     f"peak velocity {p.velocity:.2f} m/s (limit {limits.max_velocity:g}){vz}, acceleration "
+                     f"{p.acceleration:.2f} m/s^2 (limit {limits.max_acceleration:g}), tilt {p.tilt_deg:.1f} deg "
+                     f"(limit {limits.max_tilt_deg:g})")
+        reasons += [_needs(name, c, e) for e in c.over]
+        for e in c.near:
+            key, unit, fmt = _QUANTITY[e.quantity]
+            warnings.append(f"{name}: {e.needed:{fmt}} {unit} is within {FE.MARGIN:.0%} of {key} = {e.limit:g} "
+                            f"{unit} ({e.ratio:.0%} of it): little left for the feedback")
+        rows.append({"name": name, "kind": c.window.kind, "index": c.window.index, "t0": c.window.t0,
+                     "t1": c.window.t1, "peak_velocity": p.velocity, "peak_vertical_velocity": p.vertical_velocity,
+                     "peak_acceleration": p.acceleration, "peak_tilt_deg": p.tilt_deg, "feasible": c.feasible,
+                     "over": [{"quantity": e.quantity, "needed": e.needed, "limit": e.limit} for e in c.over],
+                     "near": [{"quantity": e.quantity, "needed": e.needed, "limit": e.limit} for e in c.near]})
+    data = {"g": FE.G, "margin": FE.MARGIN, "feasible": not reasons,
+            "limits": {k: (v if np.isfinite(v) else None) for k, v in limits.__dict__.items()}, "formations": rows}
+    return data, lines, reasons, warnings
 
 
 def entry_report(cfg, sc) -> tuple[list[str], list[str]]:
@@ -241,7 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
     cc = csub.add_parser("check", help="validate a swarm.yaml")
     cc.add_argument("file")
     cc.set_defaults(func=cmd_config_check)
-    ck = sub.add_parser("check", help="stability check: Theorem 1, feasibility (10), numerical verdict")
+    ck = sub.add_parser("check", help="stability check: Theorem 1, feasibility (10), numerical verdict, "
+                                      "physical feasibility against safety.max_*")
     ck.add_argument("--config", required=True, metavar="FILE")
     ck.add_argument("--json", action="store_true", help="machine-readable output")
     ck.set_defaults(func=cmd_check)

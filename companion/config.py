@@ -247,6 +247,10 @@ class SafetyConfig(Strict):
     max_velocity: Positive = Field(3.5, description="horizontal velocity setpoint clamp, m/s")
     max_acceleration: Positive = Field(10.0, description="acceleration setpoint clamp, m/s^2")
     max_vertical_velocity: Positive = Field(1.0, description="vertical velocity clamp, m/s")
+    max_tilt_deg: Annotated[float, Field(gt=0, lt=90, allow_inf_nan=False)] = Field(
+        45.0, description="deg: the vehicle's tilt limit (PX4's MPC_TILTMAX_AIR, default 45). 'companion check' "
+                          "fails a formation whose acceleration needs more tilt, atan(a_hor / g), g = 9.81 m/s^2; "
+                          "nothing sets it on the vehicle, so raise MPC_TILTMAX_AIR to match")
     geofence: Geofence = Geofence(min=[-5.0, -5.0, 0.0], max=[5.0, 5.0, 3.0])
     min_separation: Positive = Field(0.3, description="warning / hold distance to any neighbour, m")
     mocap_timeout: Positive = Field(0.3, description="no pose for this long: hold (s)")

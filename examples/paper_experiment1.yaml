@@ -34,6 +34,8 @@ delays:
 safety:
   max_velocity: 3.5
   max_acceleration: 10.5
+  max_tilt_deg: 50.0    # the circle's 9.86 m/s^2 needs ~45.1 deg of tilt, more than PX4's default 45 deg
+                        # (MPC_TILTMAX_AIR): set MPC_TILTMAX_AIR to 50 on the vehicles as well
   geofence: {min: [-2.5, -2.5, 0.0], max: [2.5, 2.5, 2.5]}
 
 transport:

@@ -46,6 +46,8 @@ delays:                 # samples; the paper prints tau_13 twice, the 2-4 pair i
 safety:                 # the paper's circle needs ~3.1 m/s and ~9.9 m/s^2
   max_velocity: 3.5
   max_acceleration: 10.5
+  max_tilt_deg: 50.0    # the circle's 9.86 m/s^2 needs ~45.1 deg of tilt, more than PX4's default 45 deg
+                        # (MPC_TILTMAX_AIR): set MPC_TILTMAX_AIR to 50 on the vehicles as well
 
 sim:
   duration: 40.0

@@ -108,7 +108,7 @@ def test_no_command_prints_help_and_exits_2():
 def test_k11_zero_warns_that_the_formation_centre_is_free_to_drift(tmp_path, paper_yaml, command):
     r = run(*command, write(tmp_path, paper_yaml.replace("k11: -5.0", "k11: 0.0")))
     assert r.returncode == 0, r.stdout + r.stderr  # a warning, not a failure
-    (line,) = [ln for ln in r.stdout.splitlines() if ln.startswith("WARNING: ")]
+    (line,) = [ln for ln in r.stdout.splitlines() if ln.startswith("WARNING: k11")]  # (and the margin warnings)
     assert "k11 = 0" in line and "free to drift" in line and "common offset h_R" in line
     assert "k12 = -1 < 0 alone only anchors the velocity" in line
     assert "To anchor it, give k11 a small negative value, e.g. k11 = -0.25" in line and "stable" in line
@@ -117,10 +117,68 @@ def test_k11_zero_warns_that_the_formation_centre_is_free_to_drift(tmp_path, pap
 @pytest.mark.parametrize("command", [("check", "--config"), ("config", "check")])
 def test_no_drift_warning_when_k11_anchors_the_centre(command):
     r = run(*command, PAPER)
-    assert r.returncode == 0 and "WARNING" not in r.stdout
+    assert r.returncode == 0 and "WARNING: k11" not in r.stdout and "free to drift" not in r.stdout
 
 
 def test_check_json_lists_the_drift_warning(tmp_path, paper_yaml):
     r = run("check", "--config", write(tmp_path, paper_yaml.replace("k11: -5.0", "k11: 0.0")), "--json")
-    (w,) = json.loads(r.stdout)["warnings"]
+    (w,) = [w for w in json.loads(r.stdout)["warnings"] if w.startswith("k11")]
     assert "free to drift" in w
+
+
+# ------------------------------------------------------------------ physical feasibility
+
+
+def test_check_fails_a_formation_that_needs_more_tilt_than_the_vehicle_allows(tmp_path, paper_yaml):
+    r = run("check", "--config", write(tmp_path, paper_yaml.replace("max_tilt_deg: 50.0", "max_tilt_deg: 45.0")))
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "FAIL: formation: circle needs 9.84 m/s^2 (tilt 45.1 deg) but safety.max_tilt_deg is 45.0" in r.stdout
+    assert "[FAIL] formation: circle, t = 0-40 s: peak velocity 3.14 m/s (limit 3.5), acceleration 9.84 m/s^2 " \
+           "(limit 10.5), tilt 45.1 deg (limit 45)" in r.stdout
+
+
+def test_check_fails_a_formation_faster_than_max_velocity(tmp_path, paper_yaml):
+    r = run("check", "--config", write(tmp_path, paper_yaml.replace("max_velocity: 3.5", "max_velocity: 3.0")))
+    assert r.returncode == 1
+    assert "FAIL: formation: circle needs 3.14 m/s but safety.max_velocity is 3 m/s" in r.stdout
+
+
+def test_check_passes_a_formation_the_vehicle_can_fly(tmp_path, paper_yaml):
+    r = run("check", "--config", write(tmp_path, paper_yaml.replace("omega: 3.14", "omega: 0.5")))
+    assert r.returncode == 0, r.stdout
+    assert "[ok] formation: circle, t = 0-40 s: peak velocity 0.50 m/s (limit 3.5), acceleration 0.25 m/s^2 " \
+           "(limit 10.5), tilt 1.5 deg (limit 50)" in r.stdout
+    assert "WARNING" not in r.stdout
+
+
+def test_check_warns_when_a_peak_is_within_ten_percent_of_its_limit():
+    r = run("check", "--config", PAPER)
+    assert r.returncode == 0  # a warning, not a failure
+    warned = [ln for ln in r.stdout.splitlines() if ln.startswith("WARNING: formation: circle")]
+    assert warned == [
+        "WARNING: formation: circle: 9.84 m/s^2 is within 10% of safety.max_acceleration = 10.5 m/s^2 (94% of it): "
+        "little left for the feedback",
+        "WARNING: formation: circle: 45.1 deg is within 10% of safety.max_tilt_deg = 50 deg (90% of it): "
+        "little left for the feedback"]
+
+
+def test_check_json_reports_the_peaks_and_limits():
+    data = json.loads(run("check", "--config", PAPER, "--json").stdout)
+    ph = data["physical"]
+    (f,) = ph["formations"]
+    assert f["name"] == "formation: circle" and f["feasible"] is True and ph["feasible"] is True
+    assert f["peak_velocity"] == pytest.approx(3.14, abs=0.01)
+    assert f["peak_acceleration"] == pytest.approx(9.84, abs=0.01)
+    assert f["peak_tilt_deg"] == pytest.approx(45.08, abs=0.01)
+    assert [n["quantity"] for n in f["near"]] == ["acceleration", "tilt_deg"]
+    assert ph["limits"] == {"max_velocity": 3.5, "max_acceleration": 10.5, "max_tilt_deg": 50.0,
+                            "max_vertical_velocity": None}
+
+
+def test_check_names_the_sequence_transition_that_cannot_be_flown(tmp_path):
+    text = (EXAMPLES / "formation_change.yaml").read_text()
+    assert "transition: 4.0" in text
+    r = run("check", "--config", write(tmp_path, text.replace("transition: 4.0", "transition: 0.5")))
+    assert r.returncode == 1
+    assert "FAIL: formation.steps[0] -> [1]: polygon -> line needs" in r.stdout
+    assert "[ok] formation.steps[0]: polygon, t = 0-15 s: peak velocity 0.00 m/s" in r.stdout

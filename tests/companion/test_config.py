@@ -121,3 +121,17 @@ def test_defaults_are_safe_for_flight(paper_yaml):
     assert cfg.transport.timestamping is True
     assert cfg.vehicle.set_parameters == {}
     assert cfg.vehicle.takeoff_altitude == 1.2
+
+
+def test_max_tilt_deg_defaults_to_px4s_45_degrees(paper_yaml):
+    cfg = parse_config_text(paper_yaml.replace("  max_tilt_deg: 50.0", "  min_separation: 0.3"))
+    assert cfg.safety.max_tilt_deg == 45.0
+    assert "MPC_TILTMAX_AIR" in json_schema()["$defs"]["SafetyConfig"]["properties"]["max_tilt_deg"]["description"]
+
+
+@pytest.mark.parametrize("value, expected", [("-5", "greater than 0"), ("0", "greater than 0"),
+                                             ("90", "less than 90"), ("120", "less than 90"), (".inf", "finite")])
+def test_max_tilt_deg_outside_0_to_90_degrees_is_rejected(paper_yaml, value, expected):
+    (line,) = _bad(paper_yaml.replace("max_tilt_deg: 50.0", f"max_tilt_deg: {value}"))
+    where = 1 + [n for n, ln in enumerate(paper_yaml.splitlines()) if "max_tilt_deg" in ln][0]
+    assert line.startswith(f"swarm.yaml:{where}: safety.max_tilt_deg: ") and expected in line
