@@ -27,7 +27,7 @@ import numpy as np
 from . import keys, wire
 from .config import SwarmConfig
 from .core.assignment import Clearance, assign_slots, entry_clearance, path_clearance
-from .core.formation import entry_from_hover, sample, started_formation
+from .core.formation import RigidEntry, entry, entry_from_hover, sample, started_formation
 from .scenario import build
 
 GROUND = 0
@@ -97,6 +97,10 @@ def plan_entry(cfg: SwarmConfig, positions: Mapping[int, Sequence[float]], targe
     p = np.array([np.asarray(positions[i], dtype=float)[:d] for i in range(1, n + 1)])
     sc = build(cfg)
     slots = sample(sc.formation, [0], cfg.T, exact=sc.exact).hp[0]
+    if cfg.formation.entry > 0 and not target:
+        probe = entry(sc.formation, p, cfg.formation.entry)
+        if isinstance(probe, RigidEntry):  # the entry's frame starts turned back: assign in that frame
+            slots = probe.start_slots()
     auto = cfg.formation.assign == "auto"
     if auto and target:
         raise ValueError("formation.assign: auto assigns the slots of the whole swarm: start it without --target")

@@ -19,7 +19,7 @@ formation:
   radius: 1.0
   omega: 0.5
   assign: auto           # slots by a minimum-cost assignment from where the agents hover: no crossings
-  entry: 6.0             # s: the formation starts where they hover and is entered along h (no step)
+  entry: 8.0             # s: the formation starts where they hover, at rest, and is entered along h (no step)
 
 topology:
   graphs:
@@ -60,10 +60,11 @@ vehicle:
 
 control:                 # protocol (5) on an internal reference the vehicle tracks (docs/control.md)
   mode: reference
-  kp: 1.5
-  ki: 0.3
+  kp: 1.0                # ki 0.3 with kp 1.5 wound up in the entry: separation failsafe in 2 of 2 SITL runs
+  ki: 0.0
   ff: 1.2
-  jerk: 0.25
+  jerk: 0.15
+  shift: 0.4             # s: PX4 SITL trailed the reference by 0.45 s (0.22-0.25 m at 0.5 m/s) without it
 
 mocap:
   driver: zenoh

@@ -246,12 +246,21 @@ def max_feasibility_defect(formation: Formation, T: float, steps: int, *, exact:
 
 @dataclass(frozen=True)
 class RigidEntry(Formation):
-    """A rigid (rotating) shape entered from ``start``: straight lines in the shape's own rotating frame.
+    """A rigid (rotating) shape entered from ``start``: straight lines in the shape's own rotating frame,
+    whose rotation starts from rest.
 
-    With R(t) = R_z(rotation_rate t + phase), c the centre and o_i the offsets,
-    q_i(0) = R(0)^T (start_i - c) and w = smootherstep(t / duration):
+    With w = smootherstep(t / duration), c the centre and o_i the offsets, the
+    frame turns at rotation_rate * w(t), so that every agent starts at rest (a
+    frame turning at full rate from t = 0 asked agents 2.5 m from the centre of
+    a 0.5 rad/s circle for 1.75 m/s at once):
 
-        h_i(t) = c + R(t) [(1 - w) q_i(0) + w o_i].
+        theta(t) = phase + rotation_rate (t + duration Phi(t / duration)),   theta' = rotation_rate w,
+        Phi(x)   = integral_x^1 (1 - w(s)) ds = (1 - x) - 1/2 + x^6 - 3 x^5 + 5/2 x^4,
+        q_i(0)   = R_z(theta(0))^T (start_i - c),
+        h_i(t)   = c + R_z(theta(t)) [(1 - w) q_i(0) + w o_i].
+
+    theta(t) = phase + rotation_rate t from t = duration on: the entry ends on
+    the shape, with its velocity and acceleration (w is C2).
 
     A rotation keeps distances, so any two agents are as far apart as on straight
     lines from q(0) to o flown at proportional speed: the minimum-sum-of-squares
@@ -270,15 +279,29 @@ class RigidEntry(Formation):
     def dim(self) -> int:  # type: ignore[override]
         return self.shape.dim
 
+    def theta(self, t) -> np.ndarray:
+        """The frame's angle theta(t) (rad)."""
+        t = np.asarray(t, dtype=float)
+        x = np.clip(t / self.duration, 0.0, 1.0)
+        phi = (1 - x) - 0.5 + x ** 6 - 3 * x ** 5 + 2.5 * x ** 4
+        return self.shape.phase + self.shape.rotation_rate * (np.maximum(t, 0.0) + self.duration * phi)
+
     def positions(self, t):
         t = np.atleast_1d(np.asarray(t, dtype=float))
         f = self.shape
-        R0 = _rotation_z(np.array([f.phase]), f.dim)[0]
+        R0 = _rotation_z(np.atleast_1d(self.theta(0.0)), f.dim)[0]
         q0 = (np.asarray(self.start, dtype=float) - f.center) @ R0  # rows R0^T (start_i - c)
         w = smootherstep(t / self.duration)[:, None, None]
         q = (1 - w) * q0 + w * f.offsets
-        R = _rotation_z(f.rotation_rate * t + f.phase, f.dim)
+        R = _rotation_z(self.theta(t), f.dim)
         return np.einsum("kab,knb->kna", R, q) + f.center
+
+    def start_slots(self) -> np.ndarray:
+        """Where the slots are in the frame the entry starts in, R_z(theta(0)) o_i + c: what the agents'
+        start positions are assigned to (straight lines in that frame are the paths flown)."""
+        f = self.shape
+        R0 = _rotation_z(np.atleast_1d(self.theta(0.0)), f.dim)[0]
+        return f.offsets @ R0.T + f.center
 
 
 def entry(formation: Formation, start: np.ndarray, duration: float) -> Formation:

@@ -111,8 +111,8 @@ def test_the_entry_is_its_own_window_over_its_duration():
     ws = windows(shape, 40.0, (entry(shape, start, 6.0), 6.0))
     assert [(w.kind, w.t0, w.t1) for w in ws] == [("entry", 0.0, 6.0), ("formation", 0.0, 40.0)]
     e, f = check_windows(ws, T, Limits())
-    # the entry starts in the circle's rotating frame: at t = 0 h moves each start point at w |start - c|
-    assert e.peaks.velocity >= 0.5 * math.hypot(2.25, 2.5) - 1e-2 > f.peaks.velocity
+    # the way in from 2.5-3.4 m away in 6 s is faster than the circle itself (0.5 m/s)
+    assert e.peaks.velocity > 2 * f.peaks.velocity
 
 
 def test_an_empty_or_reversed_window_is_an_error():

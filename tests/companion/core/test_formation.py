@@ -352,7 +352,8 @@ def test_entry_from_hover_puts_each_agent_at_the_head_of_its_slot():
 
 def test_a_rigid_entry_keeps_the_straight_line_clearance_of_its_rotating_frame():
     """Entered on straight lines in the shape's rotating frame, pairs are as far apart as on straight
-    lines from the start to the shape at t = 0: the ground's straight-line check is the flown one."""
+    lines from the start to the slots of the frame the entry starts in (RigidEntry.start_slots):
+    the ground's straight-line check is the flown one."""
     from companion.core.assignment import entry_clearance, path_clearance
     from companion.core.formation import circle, entry
 
@@ -362,6 +363,19 @@ def test_a_rigid_entry_keeps_the_straight_line_clearance_of_its_rotating_frame()
     for duration in (2.0, 6.0):
         f = entry(shape, start, duration)
         hp = sample(f, np.arange(int(duration / T) + 40), T, exact=True).hp
-        straight = entry_clearance(start, sample(shape, [0], T).hp[0]).distance
+        straight = entry_clearance(start, f.start_slots()).distance
         assert path_clearance(hp).distance == pytest.approx(straight, abs=0.01)
         assert np.allclose(hp[0], start)
+
+
+def test_a_rigid_entry_starts_at_rest_and_ends_on_the_shape():
+    from companion.core.formation import circle, entry
+
+    shape = circle(4, 1.0, 0.5)
+    start = np.array([[-2.25, -2.5], [-0.75, -2.5], [0.75, -2.5], [2.25, -2.5]])
+    T = 0.05
+    f = entry(shape, start, 8.0)
+    s = sample(f, np.arange(0, 240), T, exact=True)
+    assert np.abs(s.hv[0]).max() < 1e-3 and np.abs(s.ha[0]).max() < 0.05  # no jump in the velocity asked
+    after = sample(shape, np.arange(160, 240), T, exact=True)
+    assert np.allclose(s.hp[160:], after.hp, atol=1e-12) and np.allclose(s.hv[160:], after.hv, atol=1e-12)
