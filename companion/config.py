@@ -19,7 +19,7 @@ from typing import Annotated, Any, Literal, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from sim_harness.plants import MultirotorParams
+from .models.multirotor import MultirotorParams
 
 
 class ConfigError(Exception):

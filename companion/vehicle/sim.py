@@ -1,6 +1,6 @@
 """The ``sim`` vehicle driver: an in-process stand-in for PX4 + MAVSDK.
 
-The plant (sim_harness.plants: the realistic multirotor, or an ideal
+The plant (companion.models: the realistic multirotor, or an ideal
 vehicle) runs in real time in its own asyncio task, every ``dt`` seconds. A
 small autopilot mimics what the daemon relies on in PX4:
 
@@ -29,7 +29,7 @@ import time
 
 import numpy as np
 
-from sim_harness.plants import GRAVITY, Multirotor, MultirotorParams
+from ..models.multirotor import GRAVITY, Multirotor, MultirotorParams
 
 from .base import AutopilotMode, Vehicle, VehicleError, VehicleState
 
