@@ -7,6 +7,9 @@
     companion config check FILE          validate a swarm.yaml (exit 0 ok, 2 bad)
     companion check --config FILE        Theorem 1, (10), the numerical verdict and physical feasibility
                                          (exit 0 pass, 1 fail)
+        [--plant realistic|config|FILE]  ... and the verdict with that vehicle model inside the loop
+    companion tune --config FILE         gains stable on the vehicle model with the least predicted Df
+        [--plant realistic|config|FILE]
     companion mocap-bridge --config FILE the ground's mocap bridge: poses -> MOCAP on <prefix>/mocap/<id>
 
 Exit status 2 means the input (arguments or config) is unusable; the error
@@ -59,8 +62,11 @@ def config_warnings(cfg) -> list[str]:
     return [drift] if drift else []
 
 
-def check_report(cfg) -> tuple[dict, list[str], bool]:
-    """Run the stability check for a config: (json-able dict, text lines, passed)."""
+def check_report(cfg, plant=None) -> tuple[dict, list[str], bool]:
+    """Run the stability check for a config: (json-able dict, text lines, passed).
+
+    ``plant``: (MultirotorParams, label), from plantcheck.load_plant, to also decide stability with that
+    vehicle model inside the loop."""
     from .core.formation import max_feasibility_defect
     from .core.stability import check
     from .scenario import build
@@ -109,13 +115,21 @@ def check_report(cfg) -> tuple[dict, list[str], bool]:
     lines += entry
     physical, phys_lines, phys_reasons, phys_warnings = physical_report(cfg, sc)
     lines += phys_lines
-    warnings = r.warnings + entry_warnings + phys_warnings
-    reasons = r.reasons + phys_reasons
-    passed = r.passed and not phys_reasons
+    vehicle, veh_reasons, veh_warnings = None, [], []
+    if plant is not None:
+        from .plantcheck import vehicle_report
+
+        vehicle, veh_lines, veh_reasons, veh_warnings = vehicle_report(cfg, sc, *plant)
+        lines += veh_lines
+    warnings = r.warnings + entry_warnings + phys_warnings + veh_warnings
+    reasons = r.reasons + phys_reasons + veh_reasons
+    passed = r.passed and not phys_reasons and not veh_reasons
     lines += [f"WARNING: {w}" for w in warnings]
     if passed:
         verdict = ("PASS: Theorem 1 holds" if r.theorem1_holds and nv.stable else
                    "PASS: Theorem 1 does not apply, but the numerical check finds the system stable")
+        if vehicle is not None:
+            verdict += f", and so does the check with the vehicle model (margin 1 - rho = {vehicle['margin']:.3g})"
         lines.append(verdict)
     else:
         lines += [f"FAIL: {reason}" for reason in reasons]
@@ -129,6 +143,7 @@ def check_report(cfg) -> tuple[dict, list[str], bool]:
         "numeric": {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in nv.as_dict().items()},
         "suggestion": None if r.suggestion is None else r.suggestion.__dict__,
         "physical": physical,
+        "vehicle": vehicle,
         "reasons": reasons,
         "warnings": warnings,
     }
@@ -249,12 +264,39 @@ def cmd_check(args) -> int:
         cfg = load_config(args.config)
     except ConfigError as exc:
         return _err(exc.first())
-    data, lines, passed = check_report(cfg)
+    plant = None
+    if args.plant:
+        from .plantcheck import PlantError, load_plant
+
+        try:
+            plant = load_plant(args.plant, cfg)
+        except PlantError as exc:
+            return _err(str(exc))
+    data, lines, passed = check_report(cfg, plant)
     if args.json:
         print(json.dumps(data, indent=2))
     else:
         print("\n".join(lines))
     return 0 if passed else 1
+
+
+def cmd_tune(args) -> int:
+    from .plantcheck import PlantError, load_plant, tune_report
+
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        return _err(exc.first())
+    try:
+        plant = load_plant(args.plant, cfg)
+    except PlantError as exc:
+        return _err(str(exc))
+    if args.samples < 1 or args.rounds < 0:
+        return _err("--samples must be >= 1 and --rounds >= 0")
+    data, lines, found = tune_report(cfg, *plant, objective=args.objective, samples=args.samples,
+                                     rounds=args.rounds, min_margin=args.min_margin, seed=args.seed)
+    print(json.dumps(data, indent=2) if args.json else "\n".join(lines))
+    return 0 if found else 1
 
 
 def cmd_daemon(args) -> int:
@@ -335,8 +377,24 @@ def build_parser() -> argparse.ArgumentParser:
     ck = sub.add_parser("check", help="stability check: Theorem 1, feasibility (10), numerical verdict, "
                                       "physical feasibility against safety.max_*")
     ck.add_argument("--config", required=True, metavar="FILE")
+    ck.add_argument("--plant", metavar="realistic|config|FILE",
+                    help="also decide stability with the vehicle model in the loop: stock PX4 (realistic), the "
+                         "config's sim.realistic (config), or a YAML/JSON file of MultirotorParams fields")
     ck.add_argument("--json", action="store_true", help="machine-readable output")
     ck.set_defaults(func=cmd_check)
+    tu = sub.add_parser("tune", help="suggest gains stable on the vehicle model with the least predicted Df")
+    tu.add_argument("--config", required=True, metavar="FILE")
+    tu.add_argument("--plant", default="realistic", metavar="realistic|config|FILE",
+                    help="the vehicle model (default realistic: stock PX4 v1.16)")
+    tu.add_argument("--objective", choices=["df", "margin"], default="df",
+                    help="least predicted Df (default) or largest stability margin")
+    tu.add_argument("--samples", type=int, default=300, metavar="N", help="random gain sets in the first round")
+    tu.add_argument("--rounds", type=int, default=2, metavar="R", help="refinement rounds (default 2)")
+    tu.add_argument("--min-margin", type=float, default=2e-4, metavar="M",
+                    help="the least margin 1 - rho per step a suggestion must have (default 2e-4)")
+    tu.add_argument("--seed", type=int, default=0, help="of the random search (default 0)")
+    tu.add_argument("--json", action="store_true", help="machine-readable output")
+    tu.set_defaults(func=cmd_tune)
     mb = sub.add_parser("mocap-bridge", help="ground station: publish mocap poses as MOCAP messages over zenoh")
     mb.add_argument("--config", required=True, metavar="FILE")
     mb.add_argument("--source", choices=["motioncapture", "px4-sitl"], help="override mocap.bridge.source")

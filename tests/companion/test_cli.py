@@ -182,3 +182,83 @@ def test_check_names_the_sequence_transition_that_cannot_be_flown(tmp_path):
     assert r.returncode == 1
     assert "FAIL: formation.steps[0] -> [1]: polygon -> line needs" in r.stdout
     assert "[ok] formation.steps[0]: polygon, t = 0-15 s: peak velocity 0.00 m/s" in r.stdout
+
+
+# -- the check and the gain search with the vehicle model (--plant, tune) ----------------------------------------
+
+
+def slow_stable(paper_yaml):
+    """The paper's swarm with gains that suit the stock vehicle in direct mode, on a 0.5 rad/s circle."""
+    return paper_yaml.replace("k11: -5.0, k12: -1.0", "k11: -1.0, k12: -1.5").replace("omega: 3.14", "omega: 0.5")
+
+
+def test_check_plant_realistic_fails_the_paper_gains_with_the_spectral_radius_and_the_mode():
+    r = run("check", "--config", PAPER, "--plant", "realistic")
+    assert r.returncode == 1, r.stdout
+    fail = [ln for ln in r.stdout.splitlines() if ln.startswith("FAIL: the closed loop with the vehicle")]
+    assert len(fail) == 1, r.stdout
+    assert "control.mode direct" in fail[0] and "spectral radius over one schedule period = 1.7" in fail[0]
+    assert "margin 1 - rho = -0.0027" in fail[0]
+    assert "the agents moving together" in fail[0] and "K1 = [-5, -1]" in fail[0]
+
+
+def test_check_plant_realistic_passes_a_slow_stable_config(tmp_path, paper_yaml):
+    r = run("check", "--config", write(tmp_path, slow_stable(paper_yaml)), "--plant", "realistic")
+    assert r.returncode == 0, r.stdout
+    assert "and so does the check with the vehicle model (margin 1 - rho = 0.000917)" in r.stdout
+    assert "predicted on the linear model from the initial states (40 s): Df max over the last 10 s = 0.07" in r.stdout
+
+
+def test_check_without_plant_leaves_the_vehicle_out():
+    r = run("check", "--config", PAPER)
+    assert r.returncode == 0 and "Vehicle model check" not in r.stdout
+
+
+def test_check_plant_file_takes_its_parameters(tmp_path):
+    # a vehicle much faster than PX4's stock loop: the paper's gains hold on it
+    fast = write(tmp_path, "# fitted\nattitude_time_constant: 0.02\nvel_p_acc: 6.0\nvel_d_acc: 0.0\n", "fast.yaml")
+    r = run("check", "--config", PAPER, "--plant", fast)
+    assert r.returncode == 0, r.stdout
+    assert "attitude_time_constant = 0.02, vel_p_acc = 6, vel_d_acc = 0; the rest stock" in r.stdout
+
+
+def test_check_plant_rejects_an_unknown_parameter_with_exit_2(tmp_path):
+    r = run("check", "--config", PAPER, "--plant", write(tmp_path, "MPC_XY_VEL_P_ACC: 1.8\n", "bad.yaml"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "MPC_XY_VEL_P_ACC: Extra inputs are not permitted" in r.stderr
+
+
+def test_check_json_reports_the_vehicle_verdict():
+    data = json.loads(run("check", "--config", PAPER, "--plant", "realistic", "--json").stdout)
+    v = data["vehicle"]
+    assert v["stable"] is False and v["mode"] == "direct"
+    assert v["margin"] == pytest.approx(-0.0027, abs=1e-4)
+    assert v["axes"]["horizontal"]["dominant"]["common_fraction"] > 0.9
+
+
+def test_check_plant_runs_without_the_simulator_installed(tmp_path):
+    blocker = tmp_path / "sim_harness"
+    blocker.mkdir()
+    (blocker / "__init__.py").write_text("raise ImportError('the drone install has no sim_harness')\n")
+    env = {**__import__("os").environ, "PYTHONPATH": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-m", "companion.cli", "check", "--config", PAPER, "--plant", "realistic"],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "FAIL: the closed loop with the vehicle" in r.stdout
+
+
+def test_tune_suggests_gains_that_pass_the_check(tmp_path, paper_yaml):
+    r = run("tune", "--config", PAPER, "--samples", "40", "--rounds", "1")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "config's gains k11 = -5, k12 = -1, k21 = 0.2, k22 = 0.4: UNSTABLE on the vehicle model" in r.stdout
+    assert "predicted margin 1 - rho = " in r.stdout and "predicted Df (max over the last 10 s) = " in r.stdout
+    line = next(ln for ln in r.stdout.splitlines() if ln.strip().startswith("swarm.yaml: gains:"))
+    gains = line.split("gains:", 1)[1].strip()
+    tuned = paper_yaml.replace("gains: {k11: -5.0, k12: -1.0, k21: 0.2, k22: 0.4}", f"gains: {gains}")
+    c = run("check", "--config", write(tmp_path, tuned), "--plant", "realistic")
+    assert "and so does the check with the vehicle model" in c.stdout, c.stdout
+
+
+def test_tune_with_an_unknown_plant_exits_2():
+    r = run("tune", "--config", PAPER, "--plant", "nosuch.yaml")
+    assert r.returncode == 2 and "no such file" in r.stderr
