@@ -222,14 +222,24 @@ class RandomDelays(Strict):
 
 
 class DelayConfig(Strict):
-    """Delays tau_ij in samples (what i receives from j is tau_ij samples old)."""
+    """Delays tau_ij in samples (what i receives from j is tau_ij samples old). The table (default_tau,
+    tau, symmetric, random) is what the simulator applies, and what the daemons add with inject."""
 
     tau_max: Annotated[int, Field(ge=0, le=1000)] = Field(
         description="edges whose measured delay exceeds tau_max samples are dropped (Remark 4)")
-    default_tau: Annotated[int, Field(ge=0)] = Field(0, description="simulation: tau of pairs not listed")
-    tau: list[list[int]] = Field(default_factory=list, description="simulation: [i, j, tau_ij] entries")
+    default_tau: Annotated[int, Field(ge=0)] = Field(0, description="simulation / inject: tau of pairs not listed")
+    tau: list[list[int]] = Field(default_factory=list, description="simulation / inject: [i, j, tau_ij] entries")
     symmetric: bool = Field(False, description="an entry [i, j, t] also sets tau_ji = t")
-    random: RandomDelays | None = Field(None, description="simulation: tau of unlisted pairs drawn uniformly")
+    random: RandomDelays | None = Field(None, description="simulation / inject: tau of unlisted pairs drawn "
+                                                          "uniformly")
+    inject: bool = Field(
+        False, description="real daemons: edge (i, j) uses x_j(k - tau_ij), the newest sample of j with "
+                           "k_j <= k - tau_ij for the tau_ij of this table, on top of the transport (the paper's "
+                           "experiment 2: 50-150 ms). The recorded tau per neighbour (k - k_j) is then tau_ij "
+                           "while the link delivers within tau_ij samples, the link's own when it is slower; "
+                           "tau_injected says what was configured. An edge whose tau exceeds tau_max is dropped "
+                           "(Remark 4). false (default): the newest sample, the link's delay only. The simulator "
+                           "applies the table either way")
 
 
 # ------------------------------------------------------------ flight parts

@@ -8,7 +8,8 @@ swarm clock (t_k = epoch + k T):
    the vehicle's link and mode (pilot takeover), the geofence;
 2. publish this agent's STATE for sample k;
 3. in FORMATION: wait up to ``gather`` for the in-neighbours' sample k, then
-   take for each in-edge of G(kappa) the newest sample x_j(k - tau_ij), form
+   take for each in-edge of G(kappa) the newest sample x_j(k - tau_ij) (with
+   ``delays.inject``, the newest at least the configured tau_ij old), form
    eps_j = x_j - h_j at the sender's own sample, and compute u_i with the
    core's protocol (5); send v_i + T u_i with u_i as feed-forward;
 4. in the other phases: what the state machine's phase asks for (stream a
@@ -142,7 +143,11 @@ class Daemon:
         self._start_formation: Formation = self.sc.formation  # and the formation it flies
         self.drops = wire.DropCounter()
         self.seq = wire.SeqCounter()
-        self.neighbours = NeighbourTable(agent_id, cfg.T, cfg.delays.tau_max, cfg.safety.neighbour_timeout)
+        # delays.inject: tau_ij of the config on top of the link's own delay (the paper's experiment 2)
+        self.inject = ({j: int(self.sc.tau[self.i, j - 1]) for j in range(1, cfg.n + 1) if j != agent_id}
+                       if cfg.delays.inject else None)
+        self.neighbours = NeighbourTable(agent_id, cfg.T, cfg.delays.tau_max, cfg.safety.neighbour_timeout,
+                                         inject=self.inject)
         self.sm = S.FlightStateMachine.from_config(cfg.safety, hover_offboard=cfg.vehicle.hover == "offboard")
         sf = cfg.safety
         self.geofence = Geofence(sf.geofence.min, sf.geofence.max)
@@ -597,13 +602,15 @@ class Daemon:
             self._publish_health(k, mode)
 
     async def _gather(self, k: int, t_tick: float) -> None:
-        """Wait (at most until t_k + gather) for the in-neighbours' sample k."""
+        """Wait (at most until t_k + gather) for the in-neighbours' sample k (with delays.inject, the
+        sample k - tau_ij each edge will use)."""
         kappa = k - self.k0
         want = [j for j in self._in_neighbours(kappa) if j in self.neighbours.links]
         deadline = t_tick + self.gather
+        inject = self.inject or {}
         while want:
             want = [j for j in want if (self.neighbours.links[j].latest is None
-                                        or self.neighbours.links[j].latest.k < k)]
+                                        or self.neighbours.links[j].latest.k < k - inject.get(j, 0))]
             remaining = deadline - self.now()
             if not want or remaining <= 0:
                 return
@@ -636,6 +643,8 @@ class Daemon:
         nb_info = []
         for e in edges:
             info = {"id": e.j, "a": e.a, "tau": e.tau, "used": e.used, "why": e.why}
+            if self.inject is not None:
+                info["tau_injected"] = e.injected
             if e.sample is not None:
                 info.update(k=e.sample.k, meas_time=e.sample.meas_time, delay_ms=e.sample.delay * 1e3,
                             p=e.sample.p, v=e.sample.v)

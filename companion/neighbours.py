@@ -14,14 +14,24 @@ An edge is used only while:
 
 Duplicates and out-of-order samples are dropped; a sample stamped in the
 future (meas_time or k ahead of the receiver's clock beyond a tolerance) is
-dropped and counted as clock skew. The measured delay of a message is
-receive time - measurement time (both swarm clock); the statistics per
-edge (mean, p95, max, loss) go into HEALTH and the flight record.
+dropped and counted as clock skew.
+
+With ``inject`` (``delays.inject``: the paper's experiment 2) the table delays
+each edge by the configured tau_ij on top of the transport: edge (i, j) uses
+the newest sample with k_j <= k - tau_ij, i.e. x_j(k - tau_ij) indexed by the
+sender's own sample. Its tau is then tau_ij while the link delivers within
+tau_ij samples, and the link's own when it is slower (a late or lost sample is
+never replaced by a newer one); past tau_max it is dropped like any other.
+
+The measured delay of a message is receive time - measurement time (both
+swarm clock); the statistics per edge (mean, p95, max, loss, and the link's
+own tau) go into HEALTH and the flight record.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -110,21 +120,35 @@ class EdgeUse:
     tau: int | None
     sample: Sample | None
     used: bool
-    why: str  # "ok", "never heard", "stale", "tau > tau_max", "not in formation"
+    why: str  # "ok", "never heard", "no sample k - tau_ij yet", "stale", "tau > tau_max", "not in formation"
+    injected: int = 0  # samples of tau added by delays.inject (tau = injected + what the link added)
+
+
+INJECT_MARGIN = 4  # samples of history kept beyond tau_max + 2 when delays are injected
 
 
 class NeighbourTable:
-    def __init__(self, own_id: int, T: float, tau_max: int, timeout: float, future_tolerance: float = 0.05):
+    def __init__(self, own_id: int, T: float, tau_max: int, timeout: float, future_tolerance: float = 0.05,
+                 inject: Mapping[int, int] | None = None):
+        """inject: {j: tau_ij} samples added to every edge from j on top of the link's own delay
+        (None: no injection, the newest sample is used)."""
         self.own_id = own_id
         self.T = T
         self.tau_max = tau_max
         self.timeout = timeout
         self.future_tolerance = future_tolerance
+        self.inject = None if inject is None else {int(j): int(t) for j, t in inject.items()}
         self.links: dict[int, NeighbourLink] = {}
+
+    @property
+    def depth(self) -> int:
+        """Samples kept per neighbour: enough to find x_j(k - tau) for every tau <= tau_max + 1, from a
+        newest sample up to one ahead of k; with injection a margin more for late and bunched arrivals."""
+        return self.tau_max + 2 + (INJECT_MARGIN if self.inject is not None else 0)
 
     def link(self, j: int) -> NeighbourLink:
         if j not in self.links:
-            self.links[j] = NeighbourLink(j, depth=self.tau_max + 2)
+            self.links[j] = NeighbourLink(j, depth=self.depth)
         return self.links[j]
 
     def accept(self, msg: State, recv_time: float, k_now: int) -> str | None:
@@ -133,23 +157,35 @@ class NeighbourTable:
         return self.link(msg.sender).accept(msg, recv_time, k_now, future_tolerance=self.future_tolerance)
 
     def edges(self, k: int, in_neighbours: dict[int, float], now: float) -> list[EdgeUse]:
-        """The in-edges {j: a_ij} of the active graph, each with its tau and whether it is used."""
+        """The in-edges {j: a_ij} of the active graph, each with its tau and whether it is used.
+
+        With injection the sample is the newest with k_j <= k - tau_ij, and "stale" means that
+        nothing at all was heard from j within the timeout (the delayed sample is older by design)."""
         out = []
         for j, a in sorted(in_neighbours.items()):
             link = self.links.get(j)
-            s = link.newest_at(k) if link else None
-            if s is None:
-                out.append(EdgeUse(j, a, None, None, False, "never heard"))
+            injected = self.inject.get(j, 0) if self.inject is not None else 0
+            if link is None or link.latest is None:
+                out.append(EdgeUse(j, a, None, None, False, "never heard", injected))
+                continue
+            if injected > self.tau_max:  # Remark 4: an edge delayed that long is a lost link
+                out.append(EdgeUse(j, a, injected, None, False, "tau > tau_max", injected))
+                continue
+            s = link.newest_at(k - injected)
+            if s is None:  # heard, but nothing yet as old as k - tau_ij
+                why = "never heard" if self.inject is None else "no sample k - tau_ij yet"
+                out.append(EdgeUse(j, a, None, None, False, why, injected))
                 continue
             tau = k - s.k
-            if now - s.recv_time > self.timeout:
-                out.append(EdgeUse(j, a, tau, s, False, "stale"))
+            heard = link.latest.recv_time if injected else s.recv_time
+            if now - heard > self.timeout:
+                out.append(EdgeUse(j, a, tau, s, False, "stale", injected))
             elif tau > self.tau_max:
-                out.append(EdgeUse(j, a, tau, s, False, "tau > tau_max"))
+                out.append(EdgeUse(j, a, tau, s, False, "tau > tau_max", injected))
             elif s.mode != FlightMode.FORMATION:
-                out.append(EdgeUse(j, a, tau, s, False, "not in formation"))
+                out.append(EdgeUse(j, a, tau, s, False, "not in formation", injected))
             else:
-                out.append(EdgeUse(j, a, tau, s, True, "ok"))
+                out.append(EdgeUse(j, a, tau, s, True, "ok", injected))
         return out
 
     def positions(self, now: float) -> dict[int, np.ndarray]:

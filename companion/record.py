@@ -131,7 +131,9 @@ TICK_SCHEMA = {
             "one neighbour", {
                 "id": {"type": "integer", "description": "agent id"},
                 "k": {"type": "integer", "description": "sample index of the state"},
-                "tau": {"type": "integer", "description": "samples, delay tau_ij of this state"},
+                "tau": {"type": "integer", "description": "samples, delay tau_ij of this state (k - its k_j)"},
+                "tau_injected": {"type": "integer", "description": "samples of tau added by delays.inject "
+                                                                  "(the rest is the link's); only with inject"},
                 "meas_time": _num("s, swarm clock: capture time of the state"),
                 "delay_ms": _num("ms, receive time - meas_time"),
                 "p": _vec("m, ENU position"), "v": _vec("m/s, ENU velocity"),

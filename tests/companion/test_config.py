@@ -135,3 +135,14 @@ def test_max_tilt_deg_outside_0_to_90_degrees_is_rejected(paper_yaml, value, exp
     (line,) = _bad(paper_yaml.replace("max_tilt_deg: 50.0", f"max_tilt_deg: {value}"))
     where = 1 + [n for n, ln in enumerate(paper_yaml.splitlines()) if "max_tilt_deg" in ln][0]
     assert line.startswith(f"swarm.yaml:{where}: safety.max_tilt_deg: ") and expected in line
+
+
+def test_delays_inject_is_off_unless_asked_for(paper_yaml):
+    assert parse_config_text(paper_yaml).delays.inject is False
+    assert parse_config_text(paper_yaml.replace("  tau_max: 3", "  tau_max: 3\n  inject: true")).delays.inject
+
+
+def test_delays_inject_must_be_a_boolean(paper_yaml):
+    (line,) = _bad(paper_yaml.replace("  tau_max: 3", "  tau_max: 3\n  inject: sometimes"))
+    where = 1 + [n for n, ln in enumerate(paper_yaml.splitlines()) if "tau_max" in ln][0] + 1
+    assert line == f"swarm.yaml:{where}: delays.inject: expected true or false, got 'sometimes'"

@@ -413,3 +413,45 @@ def test_reference_mode_flies_the_formation_on_the_realistic_vehicle_and_records
             p = d1.mocap.latest().position[:2]
             assert np.linalg.norm(r_p - p) <= cfg.control.anchor + 1e-9  # (R3)
     run(go())
+
+
+class _TickLog:
+    """A recorder that keeps the ticks in memory."""
+
+    def __init__(self):
+        self.ticks = []
+
+    def tick(self, **fields):
+        self.ticks.append(fields)
+
+    def event(self, *args):
+        pass
+
+    def health(self, *args):
+        pass
+
+    def close(self):
+        pass
+
+
+def test_inject_makes_each_edge_use_the_neighbours_sample_tau_ij_old():
+    async def go():
+        cfg = make_config()
+        cfg = cfg.model_copy(update={"delays": cfg.delays.model_copy(update={"inject": True})})
+        logs = {i: _TickLog() for i in range(1, cfg.n + 1)}
+        async with Fleet(cfg, recorders=logs) as f:
+            await f.formation()
+            await asyncio.sleep(3.0)  # G1 then G2: every agent hears at least one neighbour
+            tau = f.daemons[1].sc.tau
+        seen = {}
+        for i, log in logs.items():
+            for tk in log.ticks:
+                for nb in tk.get("neighbours", []):
+                    if nb["used"]:
+                        want = int(tau[i - 1, nb["id"] - 1])
+                        assert nb["tau_injected"] == want and nb["tau"] == tk["k"] - nb["k"] >= want
+                        seen.setdefault((i, nb["id"]), []).append(nb["tau"])
+        assert {(1, 4), (2, 1), (4, 3)} <= set(seen)  # tau_14 = 3, tau_21 = 1, tau_43 = 2
+        for (i, j), taus in seen.items():  # the memory bus adds nothing: most ticks use exactly tau_ij
+            assert np.median(taus) == tau[i - 1, j - 1], (i, j, taus)
+    run(go())

@@ -83,3 +83,60 @@ def test_newest_at_ignores_samples_from_the_future_of_k():
         nt.accept(state(2, k, k * T), k * T, 102)
     assert nt.links[2].newest_at(101).k == 101
     assert np.allclose(nt.links[2].newest_at(102).p, [1.0, 2.0, 0.0])
+
+
+def test_inject_uses_the_newest_sample_at_least_tau_ij_old():
+    nt = NeighbourTable(1, T, tau_max=3, timeout=1.0, inject={2: 2, 3: 0})
+    for k in range(100, 106):
+        nt.accept(state(2, k, k * T), k * T, k)
+        nt.accept(state(3, k, k * T), k * T, k)
+    e2, e3 = nt.edges(105, {2: 1.0, 3: 1.0}, 105 * T)
+    assert (e2.sample.k, e2.tau, e2.injected, e2.used) == (103, 2, 2, True)
+    assert (e3.sample.k, e3.tau, e3.injected) == (105, 0, 0)
+
+
+def test_inject_delay_is_tau_ij_while_the_link_is_faster_and_the_links_beyond():
+    def edge(link_samples):  # the link delivers sample k link_samples samples late
+        nt = NeighbourTable(1, T, tau_max=3, timeout=1.0, inject={2: 2})
+        for k in range(100, 106 - link_samples):
+            nt.accept(state(2, k, k * T), (k + link_samples) * T, k + link_samples)
+        (e,) = nt.edges(105, {2: 1.0}, 105 * T)
+        return e.sample.k, e.tau, e.used
+    assert edge(1) == (103, 2, True)
+    assert edge(3) == (102, 3, True)  # the newest heard is older than k - tau_ij
+    assert edge(4) == (101, 4, False)  # > tau_max: dropped (Remark 4)
+
+
+def test_injected_tau_above_tau_max_drops_the_edge():
+    nt = NeighbourTable(1, T, tau_max=3, timeout=1.0, inject={2: 4})
+    for k in range(100, 106):
+        nt.accept(state(2, k, k * T), k * T, k)
+    (e,) = nt.edges(105, {2: 1.0}, 105 * T)
+    assert not e.used and e.why == "tau > tau_max" and e.tau == 4
+
+
+def test_inject_keeps_history_beyond_tau_max():
+    nt = NeighbourTable(1, T, tau_max=3, timeout=1.0, inject={2: 3})
+    plain = NeighbourTable(1, T, tau_max=3, timeout=1.0)
+    for k in range(100, 120):
+        nt.accept(state(2, k, k * T), k * T, k)
+        plain.accept(state(2, k, k * T), k * T, k)
+    assert len(nt.links[2].samples) == nt.depth > len(plain.links[2].samples) == 3 + 2
+
+
+def test_an_injected_edge_is_stale_only_when_nothing_was_heard_within_the_timeout():
+    nt = NeighbourTable(1, T, tau_max=3, timeout=0.12, inject={2: 3})
+    for k in range(100, 106):
+        nt.accept(state(2, k, k * T), k * T, k)
+    (e,) = nt.edges(105, {2: 1.0}, 105 * T + 0.01)  # its sample is 0.15 s old, but 2 was heard just now
+    assert e.used and e.tau == 3
+    (e,) = nt.edges(105, {2: 1.0}, 105 * T + 0.2)
+    assert not e.used and e.why == "stale"
+
+
+def test_without_inject_the_newest_sample_is_used():
+    nt = NeighbourTable(1, T, tau_max=3, timeout=1.0)
+    for k in range(100, 106):
+        nt.accept(state(2, k, k * T), k * T, k)
+    (e,) = nt.edges(105, {2: 1.0}, 105 * T)
+    assert (e.sample.k, e.tau, e.injected) == (105, 0, 0)
