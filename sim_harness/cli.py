@@ -3,6 +3,9 @@
     sim-harness run [--config FILE] --out DIR [--duration S] [--plant ideal|realistic] [--sampling exact|literal]
     sim-harness paper --out DIR     the paper's Section 4, reproduced: exact circle, literal circle,
                                     realistic plant and the stability check, with report.md
+    sim-harness paper-flights --out DIR [--duration S]
+                                    the paper's Section 5 flights (experiments 1 and 2) flown by real
+                                    daemons in the swarm harness, with paper_flights.md / .json
 
 Without --config, ``run`` uses the embedded paper_section4 scenario.
 Exit status: 0 ok, 1 a run failed its check, 2 unusable input.
@@ -120,6 +123,32 @@ def cmd_swarm(args) -> int:
     return 0 if all(c == 0 for c in info["exit_codes"].values()) and not info["failsafes"] else 1
 
 
+def cmd_paper_flights(args) -> int:
+    from . import paper_flights
+
+    configs = paper_flights.default_configs()
+    for name in ("exp1", "exp2"):
+        if getattr(args, name):
+            configs[name] = Path(getattr(args, name))
+    if args.only:
+        configs = {args.only: configs[args.only]}
+    try:
+        for path in configs.values():
+            load_config(path)
+    except ConfigError as exc:
+        print(f"sim-harness: error: {exc.first()}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    try:
+        ok, _results, text = paper_flights.run(out, args.duration, configs, figures=not args.no_figures)
+    except TimeoutError as exc:
+        print(f"sim-harness: paper flights failed: {exc} (logs in {out})", file=sys.stderr)
+        return 1
+    print(text, end="")
+    print(f"wrote {out / 'paper_flights.md'}, {out / 'paper_flights.json'}")
+    return 0 if ok else 1
+
+
 def cmd_sitl(args) -> int:
     from . import sitl
 
@@ -230,6 +259,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="largest setpoint delay tried, ticks (default 3)")
     ft.add_argument("--out", metavar="FILE", help="write the fitted parameters as YAML")
     ft.set_defaults(func=cmd_fit)
+    pf = sub.add_parser("paper-flights", help="fly the paper's Section 5 experiments 1 and 2 with real daemons "
+                                              "(sim-harness swarm); Df, velocity and input beside the paper's")
+    pf.add_argument("--out", required=True, metavar="DIR")
+    pf.add_argument("--duration", type=float, default=40.0, metavar="S", help="seconds of formation (default 40)")
+    pf.add_argument("--exp1", metavar="FILE", help="experiment 1's config (default examples/paper_experiment1.yaml)")
+    pf.add_argument("--exp2", metavar="FILE", help="experiment 2's config (default examples/paper_experiment2.yaml)")
+    pf.add_argument("--only", choices=["exp1", "exp2"], help="fly one of the two")
+    pf.add_argument("--no-figures", action="store_true")
+    pf.set_defaults(func=cmd_paper_flights)
     pp = sub.add_parser("paper", help="reproduce the paper's Section 4 with a report")
     pp.add_argument("--out", required=True, metavar="DIR")
     pp.set_defaults(func=cmd_paper)

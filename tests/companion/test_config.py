@@ -146,3 +146,9 @@ def test_delays_inject_must_be_a_boolean(paper_yaml):
     (line,) = _bad(paper_yaml.replace("  tau_max: 3", "  tau_max: 3\n  inject: sometimes"))
     where = 1 + [n for n, ln in enumerate(paper_yaml.splitlines()) if "tau_max" in ln][0] + 1
     assert line == f"swarm.yaml:{where}: delays.inject: expected true or false, got 'sometimes'"
+
+
+def test_paper_experiment2_injects_the_section4_delays():
+    cfg = load_config(EXAMPLES / "paper_experiment2.yaml")
+    assert cfg.delays.inject and cfg.delays.tau_max == 3
+    assert not load_config(EXAMPLES / "paper_experiment1.yaml").delays.inject
