@@ -20,6 +20,9 @@ from sim_harness.px4_standin import PX4StandIn
 from sim_harness.swarm import Swarm, subset, to_formation
 from tests.companion.daemon_harness import Fleet, make_config
 
+# MAVLink UDP ports 14540 + i: files that bind them run in one xdist worker (.ci/run: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("mavlink_ports")
+
 FAST = {"LNDMC_TRIG_TIME": 0.3, "COM_DISARM_LAND": 0.5}
 TM_VEL_ACC = 0x0800
 DO_SET_MODE = 176

@@ -47,6 +47,9 @@ from mavsdk.asyncio.plugins.offboard import (  # noqa: E402
 from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa: E402
 
+# MAVLink UDP ports 14540 + i: files that bind them run in one xdist worker (.ci/run: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("mavlink_ports")
+
 ROOT = Path(__file__).resolve().parents[2]
 
 # --------------------------------------------------------------------------

@@ -29,6 +29,9 @@ from companion.vehicle.mavsdk_driver import (
     quat_to_euler,
 )
 
+# MAVLink UDP ports 14540 + i: files that bind them run in one xdist worker (.ci/run: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("mavlink_ports")
+
 S = math.sqrt(0.5)
 DEG = math.pi / 180
 
