@@ -517,9 +517,21 @@ def _cross_check(cfg: SwarmConfig) -> list[tuple[tuple, str]]:
             errs.append((path, f"tau_ij must be >= 0 samples, got {t}"))
     if dl.random is not None and dl.random.high < dl.random.low:
         errs.append((("delays", "random"), "high must be >= low"))
+    fence = cfg.safety.geofence
     for key in ("min", "max"):
-        if len(getattr(cfg.safety.geofence, key)) != 3:
+        if len(getattr(fence, key)) != 3:
             errs.append((("safety", "geofence", key), "expected [x, y, z]"))
+    if len(fence.min) == 3 and len(fence.max) == 3:
+        bad = [f"{axis}: {lo:g} >= {hi:g}" for axis, lo, hi in zip("xyz", fence.min, fence.max) if not lo < hi]
+        if bad:
+            errs.append((("safety", "geofence", "min"),
+                         f"must be below safety.geofence.max on every axis, got {'; '.join(bad)} (min {fence.min}, "
+                         f"max {fence.max})"))
+    sf = cfg.safety
+    if not sf.mocap_land_after > sf.mocap_timeout:
+        errs.append((("safety", "mocap_land_after"),
+                     f"{sf.mocap_land_after:g} s must be longer than safety.mocap_timeout = {sf.mocap_timeout:g} s "
+                     f"(no pose for mocap_timeout: hold; for mocap_land_after: land)"))
     errs += _check_bridge(cfg.mocap.bridge)
     return errs
 

@@ -152,3 +152,29 @@ def test_paper_experiment2_injects_the_section4_delays():
     cfg = load_config(EXAMPLES / "paper_experiment2.yaml")
     assert cfg.delays.inject and cfg.delays.tau_max == 3
     assert not load_config(EXAMPLES / "paper_experiment1.yaml").delays.inject
+
+
+@pytest.mark.parametrize("fence, axes", [("{min: [5.0, -5.0, 0.0], max: [-5.0, 5.0, 3.0]}", "x: 5 >= -5"),
+                                         ("{min: [-5.0, -5.0, 3.0], max: [5.0, 5.0, 3.0]}", "z: 3 >= 3")],
+                         ids=["x inverted", "z empty"])
+def test_geofence_min_not_below_max_is_a_config_error_on_its_line(paper_yaml, fence, axes):
+    text = paper_yaml.replace("  max_velocity: 3.5", f"  geofence: {fence}\n  max_velocity: 3.5")
+    (line,) = _bad(text)
+    where = 1 + [n for n, ln in enumerate(text.splitlines()) if "geofence" in ln][0]
+    assert line.startswith(f"swarm.yaml:{where}: safety.geofence.min: must be below safety.geofence.max")
+    assert axes in line
+
+
+@pytest.mark.parametrize("land_after", ["0.2", "0.3"])
+def test_mocap_land_after_not_longer_than_mocap_timeout_is_a_config_error(paper_yaml, land_after):
+    text = paper_yaml.replace("  max_velocity: 3.5", f"  mocap_timeout: 0.3\n  mocap_land_after: {land_after}\n"
+                                                     f"  max_velocity: 3.5")
+    (line,) = _bad(text)
+    where = 1 + [n for n, ln in enumerate(text.splitlines()) if "mocap_land_after" in ln][0]
+    assert line.startswith(f"swarm.yaml:{where}: safety.mocap_land_after: {land_after} s must be longer than "
+                           f"safety.mocap_timeout = 0.3 s")
+
+
+def test_mocap_timeout_raised_past_the_default_land_after_is_named(paper_yaml):
+    (line,) = _bad(paper_yaml.replace("  max_velocity: 3.5", "  mocap_timeout: 2.5\n  max_velocity: 3.5"))
+    assert "safety.mocap_land_after: 2 s must be longer than safety.mocap_timeout = 2.5 s" in line
