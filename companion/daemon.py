@@ -177,6 +177,8 @@ class Daemon:
         self._last_health = 0.0
         self._last_u = np.zeros(self.dim)
         self._signals = 0
+        self._lost: set[int] = set()  # in-neighbours whose edge went stale
+        self._missed_reported = 0  # missed deadlines at the last HEALTH
         self._h_cache: dict[int, tuple] = {}
         self._takeover_ticks = 0
         self._sep_armed: set[int] = set()
@@ -638,6 +640,7 @@ class Daemon:
         else:
             eps_i = np.stack([p3[:d] - hp[self.slot], v3[:d] - hv[self.slot]])
         edges = self.neighbours.edges(k, self._in_neighbours(kappa), now)
+        self._note_lost(edges)
         used = [e for e in edges if e.used]
         eps_n, a = [], []
         nb_info = []
@@ -730,12 +733,34 @@ class Daemon:
             self._event("state_not_sent", str(exc))
 
     def _flags(self) -> wire.HealthFlag:
-        f = wire.HealthFlag(0)
+        """HEALTH/STATE flags: the state machine's (mocap, link, geofence hold) and the daemon's own."""
+        f = wire.HealthFlag(int(self.sm.health_flags))
         if self.mocap_watch.status_now != MocapStatus.OK:
             f |= wire.HealthFlag.MOCAP_STALE
         if self.sm.link_lost:
             f |= wire.HealthFlag.PX4_LINK_LOST
+        if self._lost:
+            f |= wire.HealthFlag.NEIGHBOUR_LOST
+        if self.stats.missed > self._missed_reported:
+            f |= wire.HealthFlag.DEADLINE_MISSED  # since the last HEALTH
+        if abs(self._worst_offset()) > self.cfg.safety.clock_offset_warn:
+            f |= wire.HealthFlag.CLOCK_UNSYNCED
         return f
+
+    def _note_lost(self, edges) -> None:
+        """Log once when an in-neighbour's edge goes stale (heard before, silent past the timeout) and when it
+        comes back; NEIGHBOUR_LOST is set while any is."""
+        lost = {e.j for e in edges if e.why == "stale"}
+        back = {e.j for e in edges if e.used}
+        for j in sorted(lost - self._lost):
+            log.warning("neighbour %d lost: nothing heard for %.2f s; its edge is dropped", j,
+                        self.cfg.safety.neighbour_timeout)
+            if self.recorder is not None:
+                self.recorder.event("neighbour_lost", f"agent {j}", self.now())
+        for j in sorted(self._lost & back):
+            log.info("neighbour %d back", j)
+            self._event("neighbour_back", f"agent {j}")
+        self._lost = (self._lost | lost) - back
 
     def _publish_health(self, k: int, mode) -> None:
         active = set()
@@ -751,6 +776,7 @@ class Daemon:
             self.transport.publish(keys.health(self.prefix, self.id), msg.encode())
         except (wire.WireError, ValueError) as exc:
             self._event("health_not_sent", str(exc))
+        self._missed_reported = self.stats.missed
         if self.recorder is not None:
             offsets = {} if self.sync is None else {str(j): {"offset_ms": o * 1e3, "delay_ms": d * 1e3}
                                                      for j, (o, d, _) in self.sync.offsets().items()}

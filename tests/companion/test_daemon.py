@@ -455,3 +455,34 @@ def test_inject_makes_each_edge_use_the_neighbours_sample_tau_ij_old():
         for (i, j), taus in seen.items():  # the memory bus adds nothing: most ticks use exactly tau_ij
             assert np.median(taus) == tau[i - 1, j - 1], (i, j, taus)
     run(go())
+
+
+def test_a_lost_neighbour_is_logged_once_and_flagged_in_health(caplog):
+    async def go():
+        cfg = make_config()
+        bus = MemoryBus()
+        async with Fleet(cfg, bus=bus) as f:
+            await f.formation()
+            await asyncio.sleep(0.5)
+            for other in ("agent1", "agent2", "agent3", "ground"):
+                bus.set_link("agent4", other, drop=1.0)
+            d1 = f.daemons[1]  # hears agent 4 in G1 (the directed ring)
+            await f.until(lambda: 4 in d1._lost, 8, "agent 4 lost")
+            assert d1._flags() & wire.HealthFlag.NEIGHBOUR_LOST
+            await asyncio.sleep(0.5)
+    with caplog.at_level("WARNING", logger="companion"):
+        run(go())
+    lost = [r for r in caplog.records if "neighbour 4 lost" in r.getMessage()]
+    assert 1 <= len(lost) <= 3  # once per agent that hears agent 4, not once per tick
+
+
+def test_a_geofence_hold_sets_the_geofence_flag():
+    async def go():
+        cfg = make_config()
+        cfg = cfg.model_copy(update={"safety": cfg.safety.model_copy(update={
+            "geofence": cfg.safety.geofence.model_copy(update={"min": [-0.9, -5.0, 0.0], "max": [5.0, 5.0, 3.0]})})})
+        async with Fleet(cfg, ids=[1]) as f:
+            await f.formation()
+            await f.until_phase("HOLD", 10)
+            assert f.daemons[1]._flags() & wire.HealthFlag.GEOFENCE_BREACH
+    run(go())
