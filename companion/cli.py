@@ -140,6 +140,7 @@ def check_report(cfg, plant=None) -> tuple[dict, list[str], bool]:
         "spanning_tree_window": mu,
         "feasibility_defect": r.feasibility_defect,
         "feasible": r.feasible,
+        "lost_edges": [{"i": i + 1, "j": j + 1, "tau": t, "over": t - sc.tau_max} for i, j, t in r.lost_edges],
         "numeric": {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in nv.as_dict().items()},
         "suggestion": None if r.suggestion is None else r.suggestion.__dict__,
         "physical": physical,

@@ -87,6 +87,17 @@ def agent_input(eps_i: np.ndarray, h_ia: np.ndarray, eps_nbrs: np.ndarray, a: np
     )[0]
 
 
+def lost_edges(adjacencies, tau: np.ndarray, tau_max: int) -> list[tuple[int, int, int]]:
+    """The edges (i, j, tau_ij), 0-based and sorted, of any of the adjacencies whose tau_ij exceeds tau_max:
+    the links EdgeSet leaves out (Remark 4), so that the swarm flies as if they did not exist."""
+    tau = np.asarray(tau, dtype=np.int64)
+    found = set()
+    for A in adjacencies:
+        ii, jj = np.nonzero(np.asarray(A, dtype=float))
+        found |= {(int(i), int(j), int(tau[i, j])) for i, j in zip(ii, jj) if tau[i, j] > tau_max}
+    return sorted(found)
+
+
 @dataclass(frozen=True)
 class EdgeSet:
     """The in-edges of a topology with their delays, as flat arrays.

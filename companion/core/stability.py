@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .protocol import Gains
+from .protocol import Gains, lost_edges
 from .topology import Schedule, laplacian, min_spanning_window
 
 
@@ -323,6 +323,7 @@ class CheckReport:
     suggestion_numeric: NumericVerdict | None
     reasons: list[str]
     warnings: list[str] = field(default_factory=list)  # not failures: the exit status does not change
+    lost_edges: list[tuple[int, int, int]] = field(default_factory=list)  # (i, j, tau_ij) 0-based: tau_ij > tau_max
 
     @property
     def passed(self) -> bool:
@@ -367,6 +368,14 @@ def centre_drift_warning(schedule: Schedule, tau: np.ndarray, tau_max: int, gain
                    f"{v.settling_time_s:.1f} s; Theorem 1 then does not apply).")
 
 
+def lost_edges_reason(lost: list[tuple[int, int, int]], tau_max: int) -> str:
+    """'delays: 2 edges of the topology have tau_ij > delays.tau_max = 3 samples: ...'."""
+    listed = ", ".join(f"{i + 1} hears {j + 1} with tau_{i + 1}{j + 1} = {t} ({t - tau_max} over)" for i, j, t in lost)
+    return (f"delays: {len(lost)} edge{'s' * (len(lost) > 1)} of the topology ha{'ve' if len(lost) > 1 else 's'} "
+            f"tau_ij > delays.tau_max = {tau_max} samples: {listed}; such a link is lost (Remark 4: the daemons drop "
+            f"it and the verdict above is for the graphs without it): raise delays.tau_max or lower the delays")
+
+
 def check(schedule: Schedule, tau: np.ndarray, tau_max: int, gains: Gains, T: float, feasibility_defect: float,
           feasibility_tol: float = 1e-9) -> CheckReport:
     """Every condition of Theorem 1, (10), and the numerical verdict.
@@ -391,6 +400,9 @@ def check(schedule: Schedule, tau: np.ndarray, tau_max: int, gains: Gains, T: fl
     if mu is None:
         reasons.append("the union of the graphs over a schedule period has no spanning tree (Theorem 1 (ii)): "
                        "no agent's information reaches every other agent")
+    lost = lost_edges([schedule.graphs[g].A for g in sorted({g for g, _ in schedule.segments})], tau, tau_max)
+    if lost:
+        reasons.append(lost_edges_reason(lost, tau_max))
     if not verdict.stable:
         reasons.append(f"the closed loop is unstable: spectral radius over one schedule period = "
                        f"{verdict.rho_period:.6g} >= 1")
@@ -400,4 +412,4 @@ def check(schedule: Schedule, tau: np.ndarray, tau_max: int, gains: Gains, T: fl
         sugg_verdict = numeric_verdict(schedule, tau, tau_max, suggestion, T)
     drift = centre_drift_warning(schedule, tau, tau_max, gains, T)
     return CheckReport(dm, conds, holds, mu, feasibility_defect, feasible, verdict, suggestion,
-                       sugg_verdict, reasons, [drift] if drift else [])
+                       sugg_verdict, reasons, [drift] if drift else [], lost)

@@ -262,3 +262,15 @@ def test_tune_suggests_gains_that_pass_the_check(tmp_path, paper_yaml):
 def test_tune_with_an_unknown_plant_exits_2():
     r = run("tune", "--config", PAPER, "--plant", "nosuch.yaml")
     assert r.returncode == 2 and "no such file" in r.stderr
+
+
+def test_check_fails_a_tau_above_tau_max_naming_the_lost_edges_and_by_how_much(tmp_path, paper_yaml):
+    r = run("check", "--config", write(tmp_path, paper_yaml.replace("    - [1, 2, 1]", "    - [1, 2, 5]")))
+    assert r.returncode == 1, r.stdout
+    assert ("FAIL: delays: 2 edges of the topology have tau_ij > delays.tau_max = 3 samples: 1 hears 2 with "
+            "tau_12 = 5 (2 over), 2 hears 1 with tau_21 = 5 (2 over); such a link is lost (Remark 4") in r.stdout
+
+
+def test_check_ignores_a_tau_above_tau_max_between_agents_that_never_hear_each_other(tmp_path, paper_yaml):
+    r = run("check", "--config", write(tmp_path, paper_yaml.replace("    - [2, 4, 3]", "    - [2, 4, 9]")))
+    assert r.returncode == 0, r.stdout

@@ -21,6 +21,7 @@ from companion.core.protocol import (
     agent_input,
     double_integrator_step,
     formation_error,
+    lost_edges,
     protocol_input,
 )
 
@@ -191,6 +192,14 @@ def test_edge_set_keeps_everything_when_tau_max_is_large():
     e = EdgeSet.from_adjacency(A, tau, tau_max=4)
     got = sorted(zip(e.edge_i.tolist(), e.edge_j.tolist(), e.a.tolist(), e.tau.tolist()))
     assert got == [(0, 1, 1.0, 1), (0, 2, 2.0, 3), (1, 0, 0.5, 2), (2, 1, 4.0, 4)]
+
+
+def test_lost_edges_are_the_edges_edge_set_drops_over_every_graph_and_no_non_edge():
+    A1 = np.array([[0.0, 1.0, 2.0], [0.5, 0.0, 0.0], [0.0, 4.0, 0.0]])
+    A2 = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    tau = np.array([[0, 1, 3], [2, 0, 9], [7, 4, 0]])  # (1, 2) = 9 is not an edge of either graph
+    assert lost_edges([A1, A2], tau, tau_max=2) == [(0, 2, 3), (2, 0, 7), (2, 1, 4)]
+    assert lost_edges([A1, A2], tau, tau_max=7) == []
 
 
 # ------------------------------------------------------------ ErrorHistory
