@@ -178,6 +178,7 @@ class Daemon:
         self._last_u = np.zeros(self.dim)
         self._signals = 0
         self._lost: set[int] = set()  # in-neighbours whose edge went stale
+        self._network_down = False  # every peer silent past the neighbour timeout
         self._missed_reported = 0  # missed deadlines at the last HEALTH
         self._h_cache: dict[int, tuple] = {}
         self._takeover_ticks = 0
@@ -552,6 +553,7 @@ class Daemon:
         if pose is not None and fresh:
             self.estimator.update(pose.meas_time, pose.position)
         self._checks(now, pose if fresh else None, vs)
+        self._check_network(now)
         if fresh:
             p3 = pose.position
             if self.cfg.mocap.velocity_source == "vehicle" or pose.velocity is not None:
@@ -746,6 +748,20 @@ class Daemon:
         if abs(self._worst_offset()) > self.cfg.safety.clock_offset_warn:
             f |= wire.HealthFlag.CLOCK_UNSYNCED
         return f
+
+    def _check_network(self, now: float) -> None:
+        """NetworkLost when every peer heard so far has gone silent past the neighbour timeout (the router or
+        the network is down; one lost agent leaves the others heard); NetworkRecovered when one is heard again."""
+        silent = self.neighbours.all_silent(now)
+        if silent and not self._network_down:
+            self._network_down = True
+            log.warning("no peer heard for %.2f s: the network or the router is down",
+                        self.cfg.safety.neighbour_timeout)
+            self._fire(S.NetworkLost("no peer heard"), "no peer heard")
+        elif not silent and self._network_down:
+            self._network_down = False
+            log.info("peers heard again")
+            self._fire(S.NetworkRecovered(), "peers heard again")
 
     def _note_lost(self, edges) -> None:
         """Log once when an in-neighbour's edge goes stale (heard before, silent past the timeout) and when it

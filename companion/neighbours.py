@@ -146,6 +146,12 @@ class NeighbourTable:
         newest sample up to one ahead of k; with injection a margin more for late and bunched arrivals."""
         return self.tau_max + 2 + (INJECT_MARGIN if self.inject is not None else 0)
 
+    def all_silent(self, now: float) -> bool:
+        """True when peers were heard and none has been within ``timeout``: the network, not one agent, is down
+        (a single lost agent leaves the others heard, so this never follows from one agent's fault)."""
+        heard = [ln.latest.recv_time for ln in self.links.values() if ln.latest is not None]
+        return bool(heard) and now - max(heard) > self.timeout
+
     def link(self, j: int) -> NeighbourLink:
         if j not in self.links:
             self.links[j] = NeighbourLink(j, depth=self.depth)

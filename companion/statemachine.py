@@ -91,6 +91,12 @@ STANDDOWN; AIRBORNE = FLYING + STANDDOWN; ALL. The table is the output of
     WINDING_DOWN                   GeofenceBreach                                -> (stay)        -
     WINDING_DOWN                   SeparationViolation                           -> (stay)        -
     WINDING_DOWN                   LoopStalled                                   -> (stay)        -
+    TAKEOFF,HOVER                  NetworkLost                                   -> (stay)        -
+    FORMATION                      NetworkLost                                   -> HOLD          AUTOPILOT_HOLD
+    HOLD                           NetworkLost                                   -> (stay)        -
+    WINDING_DOWN                   NetworkLost                                   -> (stay)        -
+    HOLD                           NetworkRecovered               [network_only] -> HOVER         -
+    HOLD                           NetworkRecovered               [network_hold] -> (stay)        -
     HOLD                           HoldTimeout                                   -> FAILSAFE_LAND AUTOPILOT_LAND
     FLYING                         PilotTakeover                                 -> STANDDOWN     STOP_OFFBOARD
     STANDDOWN                      PilotTakeover                                 -> (stay)        -
@@ -118,6 +124,8 @@ Guards:
 * ``mocap_only``: MocapLost is the hold's only remaining cause.
 * ``mocap_hold``: MocapLost is one cause among others. The vehicle stays in
   HOLD for the others.
+* ``network_only``: NetworkLost is the hold's only remaining cause.
+* ``network_hold``: NetworkLost is one cause among others.
 * ``link_lost``: the link was lost.
 * ``pilot_flying``: the link was lost, and the recovery event reports
   ``mode=MANUAL``.
@@ -136,8 +144,15 @@ Design choices
   START again. HoldTimeout lands whatever the cause. Given
   ``hold_before_land``, :meth:`FlightStateMachine.tick` raises HoldTimeout
   itself. Its clock starts at the first cause other than MocapLost
-  (geofence, separation, loop stall). A mocap-only hold escalates through
-  MocapLostLong instead.
+  (geofence, separation, loop stall, network). A mocap-only hold escalates
+  through MocapLostLong instead.
+* **A network that goes silent holds, then lands.** NetworkLost means no
+  peer at all was heard within the neighbour timeout: the router or the
+  network is down, the neighbours' terms are gone and the ground cannot
+  reach the swarm. In FORMATION it holds; HoldTimeout then lands, unless
+  NetworkRecovered comes first (back to HOVER; the ground must START
+  again). One lost agent leaves the others heard, so it never cascades into
+  this.
 * **Link lost in the air** goes to FAILSAFE_LAND with ``STOP_OFFBOARD``, and
   ``output`` is ``STOP`` for as long as the link is down. Nothing the daemon
   sends can arrive, so PX4's own failsafes (offboard loss, datalink loss)
@@ -214,6 +229,8 @@ __all__ = [
     "MocapLostLong",
     "MocapRecovered",
     "NOMINAL",
+    "NetworkLost",
+    "NetworkRecovered",
     "OffboardRefused",
     "Output",
     "Phase",
@@ -500,21 +517,33 @@ class SeparationViolation(Event):
     detail: str = ""
 
 
+@dataclass(frozen=True)
+class NetworkLost(Event):
+    """No peer heard within the neighbour timeout (the router or the network is down)."""
+
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class NetworkRecovered(Event):
+    pass
+
+
 ALL_EVENTS: Final[tuple[type[Event], ...]] = (
     VehicleConnected, VehicleLost, Armed, Disarmed, CmdTakeoff, ReachedAltitude, CmdStart, CmdLand,
     CmdKill, CmdHold, Landed, MocapLost, MocapRecovered, MocapLostLong, GeofenceBreach, HoldTimeout,
     PilotTakeover, LinkLost, LinkRecovered, LoopStalled, Shutdown, Error, OffboardRefused,
-    SeparationViolation,
+    SeparationViolation, NetworkLost, NetworkRecovered,
 )
 
 #: Honoured (never ignored) in every airborne phase.
 FAILSAFE_EVENTS: Final[tuple[type[Event], ...]] = (
     MocapLost, MocapLostLong, GeofenceBreach, SeparationViolation, PilotTakeover, LinkLost, VehicleLost,
-    LoopStalled, Error, Shutdown, CmdKill,
+    LoopStalled, Error, Shutdown, CmdKill, NetworkLost,
 )
 
 #: Events that put the vehicle into HOLD; their class name is recorded as a hold cause.
-_HOLD_CAUSES: Final = (MocapLost, GeofenceBreach, SeparationViolation, LoopStalled)
+_HOLD_CAUSES: Final = (MocapLost, GeofenceBreach, SeparationViolation, LoopStalled, NetworkLost)
 
 
 # --------------------------------------------------------------------------
@@ -576,6 +605,13 @@ TABLE: Final[tuple[Rule, ...]] = (
     *(_rule({P.HOVER, P.FORMATION}, ev, P.HOLD, A.AUTOPILOT_HOLD) for ev in _HOLD_TRIGGERS),
     *(_rule(P.HOLD, ev, None) for ev in _HOLD_TRIGGERS),
     *(_rule(WINDING_DOWN, ev, None) for ev in _HOLD_TRIGGERS),
+    # the network down in FORMATION: the neighbours' terms are gone and the ground cannot reach us
+    _rule({P.TAKEOFF, P.HOVER}, NetworkLost, None),
+    _rule(P.FORMATION, NetworkLost, P.HOLD, A.AUTOPILOT_HOLD),
+    _rule(P.HOLD, NetworkLost, None),
+    _rule(WINDING_DOWN, NetworkLost, None),
+    _rule(P.HOLD, NetworkRecovered, P.HOVER, guard="network_only"),
+    _rule(P.HOLD, NetworkRecovered, None, guard="network_hold"),
     _rule(P.HOLD, HoldTimeout, P.FAILSAFE_LAND, A.AUTOPILOT_LAND),
     _rule(FLYING, PilotTakeover, P.STANDDOWN, A.STOP_OFFBOARD),
     _rule(P.STANDDOWN, PilotTakeover, None),
@@ -696,6 +732,14 @@ def _mocap_hold(sm: FlightStateMachine, ev: Event) -> str | None:
     return None if "MocapLost" in sm.hold_causes else "the hold was not entered for mocap"
 
 
+def _network_only(sm: FlightStateMachine, ev: Event) -> str | None:
+    return None if sm.hold_causes == {"NetworkLost"} else f"holding for {sorted(sm.hold_causes)}"
+
+
+def _network_hold(sm: FlightStateMachine, ev: Event) -> str | None:
+    return None if "NetworkLost" in sm.hold_causes else "the hold was not entered for the network"
+
+
 def _link_lost(sm: FlightStateMachine, ev: Event) -> str | None:
     return None if sm.link_ok is False else "the link was not lost"
 
@@ -712,6 +756,8 @@ GUARDS: Final[dict[str, Guard]] = {
     "hover_offboard": _hover_offboard,
     "mocap_only": _mocap_only,
     "mocap_hold": _mocap_hold,
+    "network_only": _network_only,
+    "network_hold": _network_hold,
     "link_lost": _link_lost,
     "pilot_flying": _pilot_flying,
 }
@@ -963,6 +1009,8 @@ class FlightStateMachine:
                     self.hold_deadline = now + self.hold_before_land
             elif isinstance(event, MocapRecovered):
                 self.hold_causes.discard("MocapLost")
+            elif isinstance(event, NetworkRecovered):
+                self.hold_causes.discard("NetworkLost")
         elif src is Phase.HOLD:
             self.hold_causes, self.hold_since, self.hold_deadline = set(), None, None
         if dst is not Phase.FORMATION and src is Phase.FORMATION:

@@ -486,3 +486,39 @@ def test_a_geofence_hold_sets_the_geofence_flag():
             await f.until_phase("HOLD", 10)
             assert f.daemons[1]._flags() & wire.HealthFlag.GEOFENCE_BREACH
     run(go())
+
+
+def test_a_silent_network_holds_every_agent_then_lands_it(caplog):
+    async def go():
+        cfg = make_config()
+        bus = MemoryBus()
+        async with Fleet(cfg, bus=bus) as f:
+            await f.formation()
+            await asyncio.sleep(0.5)
+            names = ["agent1", "agent2", "agent3", "agent4", "ground"]
+            for a in names:  # the router goes down: nobody hears anybody
+                for b in names:
+                    if a != b:
+                        bus.set_link(a, b, drop=1.0)
+            await f.until(lambda: all(p == "HOLD" for p in f.phases().values()), 5, "all holding")
+            assert all("NetworkLost" in d.sm.hold_causes for d in f.daemons.values())
+            await f.until(lambda: all(p in ("FAILSAFE_LAND", "LANDED", "CONNECTED") for p in f.phases().values()),
+                          10, "all landing after the hold")
+    with caplog.at_level("WARNING", logger="companion"):
+        run(go())
+    assert any("the network or the router is down" in r.getMessage() for r in caplog.records)
+
+
+def test_one_silent_agent_is_no_network_loss_for_the_others():
+    async def go():
+        cfg = make_config()
+        bus = MemoryBus()
+        async with Fleet(cfg, bus=bus) as f:
+            await f.formation()
+            await asyncio.sleep(0.5)
+            for other in ("agent1", "agent2", "agent3", "ground"):
+                bus.set_link("agent4", other, drop=1.0)
+            await asyncio.sleep(2.0)
+            assert [f.phases()[i] for i in (1, 2, 3)] == ["FORMATION"] * 3
+            assert not any(d._network_down for i, d in f.daemons.items() if i != 4)
+    run(go())

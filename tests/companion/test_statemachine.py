@@ -16,7 +16,8 @@ from companion.statemachine import (
     AIRBORNE, ALL_EVENTS, FAILSAFE_EVENTS, GROUND, GUARDS, TABLE, Action, Armed, CmdHold, CmdKill, CmdLand,
     CmdStart, CmdTakeoff, Disarmed, Error, FlightStateMachine, GeofenceBreach, HoldTimeout, Landed, LinkLost,
     LinkRecovered, LoopStalled, MocapLost, MocapLostLong, MocapRecovered, OffboardRefused, Output, Phase,
-    PilotTakeover, ReachedAltitude, SeparationViolation, Shutdown, VehicleConnected, VehicleLost,
+    NetworkLost, NetworkRecovered, PilotTakeover, ReachedAltitude, SeparationViolation, Shutdown, VehicleConnected,
+    VehicleLost,
 )
 from companion.vehicle.base import AutopilotMode
 from companion.wire import FlightMode, HealthFlag
@@ -46,6 +47,8 @@ PATHS: dict[Phase, list] = {
 GUARD_SETUPS: dict[tuple[str, Phase], list] = {
     ("mocap_only", P.HOLD): _UP + [MocapLost()],
     ("mocap_hold", P.HOLD): _UP + [MocapLost(), GeofenceBreach("x")],
+    ("network_only", P.HOLD): _UP + [CmdStart(T0 + 5.0), NetworkLost("no peer heard")],
+    ("network_hold", P.HOLD): _UP + [CmdStart(T0 + 5.0), NetworkLost("no peer heard"), GeofenceBreach("x")],
     ("link_lost", P.FAILSAFE_LAND): _UP + [LinkLost()],
     ("link_lost", P.STANDDOWN): _UP + [PilotTakeover(AutopilotMode.MANUAL), LinkLost()],
     ("pilot_flying", P.FAILSAFE_LAND): _UP + [LinkLost()],
@@ -626,3 +629,19 @@ def test_with_hover_offboard_the_vehicle_hovers_in_offboard_after_take_off():
 def test_by_default_the_autopilot_hovers_after_take_off():
     sm = machine_in(P.TAKEOFF)
     assert fire(sm, ReachedAltitude()).actions == []
+
+
+
+def test_a_silent_network_in_formation_holds_then_lands_on_the_hold_timeout():
+    sm = machine_in(P.FORMATION)
+    tr = fire(sm, NetworkLost("no peer heard"))
+    assert tr.target is P.HOLD and Action.AUTOPILOT_HOLD in tr.actions
+    assert sm.hold_deadline is not None  # the network does not come back on its own: land after the hold
+    tr = sm.tick(sm.hold_deadline + 0.01)
+    assert tr.target is P.FAILSAFE_LAND
+
+
+def test_the_network_back_returns_a_network_hold_to_hover_not_formation():
+    sm = machine_in(P.FORMATION)
+    fire(sm, NetworkLost("no peer heard"))
+    assert fire(sm, NetworkRecovered()).target is P.HOVER
