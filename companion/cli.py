@@ -1,6 +1,7 @@
 """The ``companion`` command.
 
-    companion --id N --config FILE       run the flight daemon for agent N (systemd runs this)
+    companion --id N --config FILE       run the flight daemon for agent N (systemd runs this); it refuses
+        [--force]                        (exit 2) a config that fails 'companion check', unless --force
     companion ctl ACTION --config FILE   ground control: takeoff, start, land, hold, kill, formation, status, monitor
     companion plot RECORD... --out DIR   the paper's figures from flight records
     companion config schema              print the swarm.yaml JSON Schema
@@ -115,6 +116,8 @@ def check_report(cfg, plant=None) -> tuple[dict, list[str], bool]:
     lines += entry
     physical, phys_lines, phys_reasons, phys_warnings = physical_report(cfg, sc)
     lines += phys_lines
+    fence, fence_lines, fence_reasons = geofence_report(cfg, sc)
+    lines += fence_lines
     vehicle, veh_reasons, veh_warnings = None, [], []
     if plant is not None:
         from .plantcheck import vehicle_report
@@ -122,8 +125,8 @@ def check_report(cfg, plant=None) -> tuple[dict, list[str], bool]:
         vehicle, veh_lines, veh_reasons, veh_warnings = vehicle_report(cfg, sc, *plant)
         lines += veh_lines
     warnings = r.warnings + entry_warnings + phys_warnings + veh_warnings
-    reasons = r.reasons + phys_reasons + veh_reasons
-    passed = r.passed and not phys_reasons and not veh_reasons
+    reasons = r.reasons + phys_reasons + fence_reasons + veh_reasons
+    passed = r.passed and not phys_reasons and not fence_reasons and not veh_reasons
     lines += [f"WARNING: {w}" for w in warnings]
     if passed:
         verdict = ("PASS: Theorem 1 holds" if r.theorem1_holds and nv.stable else
@@ -144,6 +147,7 @@ def check_report(cfg, plant=None) -> tuple[dict, list[str], bool]:
         "numeric": {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in nv.as_dict().items()},
         "suggestion": None if r.suggestion is None else r.suggestion.__dict__,
         "physical": physical,
+        "geofence": fence,
         "vehicle": vehicle,
         "reasons": reasons,
         "warnings": warnings,
@@ -188,28 +192,65 @@ def _needs(name: str, c, e) -> str:
     return f"{name} needs {need} but {key} is {limit}"
 
 
-def physical_report(cfg, sc) -> tuple[dict, list[str], list[str], list[str]]:
-    """Peak velocity, acceleration and tilt of each formation the config flies against safety.max_*
-    (core.feasibility): (json-able dict, text lines, failure reasons, warnings)."""
+def flight_windows(cfg, sc) -> tuple[list, list[str]]:
+    """The windows of h the config flies (core.feasibility.windows over sim.duration, with the way in from
+    agents[].initial when formation.entry is set), and notes on what they leave out."""
     from .core import feasibility as FE
     from .core.assignment import assign_slots
     from .core.formation import entry_from_hover, sample
 
-    s = cfg.safety
-    limits = FE.Limits(max_velocity=s.max_velocity, max_acceleration=s.max_acceleration, max_tilt_deg=s.max_tilt_deg,
-                       max_vertical_velocity=s.max_vertical_velocity if sc.dim == 3 else float("inf"))
-    lines = [f"Physical feasibility (not (10): the motion h_i asks of every agent, sampled as flown; "
-             f"tilt = atan(a_hor / g), g = {FE.G:g} m/s^2):"]
-    entry = None
+    entry, notes = None, []
     if cfg.formation.entry > 0:
         if any(a.initial is not None for a in cfg.agents):
             slots = sample(sc.formation, [0], sc.T, exact=sc.exact).hp[0]
             perm = assign_slots(sc.p0, slots) if cfg.formation.assign == "auto" else np.arange(sc.n)
             entry = (entry_from_hover(sc.formation, sc.p0, perm, cfg.formation.entry), cfg.formation.entry)
         else:
-            lines.append("  note: formation.entry starts where the agents hover at START; give agents[].initial "
+            notes.append("  note: formation.entry starts where the agents hover at START; give agents[].initial "
                          "to check the way in")
-    checks = FE.check_windows(FE.windows(sc.formation, cfg.sim.duration, entry), sc.T, limits, exact=sc.exact)
+    return FE.windows(sc.formation, cfg.sim.duration, entry), notes
+
+
+def geofence_report(cfg, sc) -> tuple[dict, list[str], list[str]]:
+    """Every h_i of every window flown (the way in too) inside safety.geofence's horizontal box
+    (core.feasibility.outside_fence): (json-able dict, text lines, failure reasons)."""
+    from .core import feasibility as FE
+
+    g = cfg.safety.geofence
+    box = f"x {g.min[0]:g}..{g.max[0]:g} m, y {g.min[1]:g}..{g.max[1]:g} m"
+    lines = [f"Geofence (safety.geofence, horizontally: {box}):"]
+    reasons, rows = [], []
+    for w in flight_windows(cfg, sc)[0]:
+        name = _window_name(cfg, w)
+        ex = FE.outside_fence(w.formation, sc.T, w.t0, w.t1, g.min, g.max, exact=sc.exact)
+        span = "" if ex is None else (f"h spans x {ex.lo[0]:.2f}..{ex.hi[0]:.2f} m, y {ex.lo[1]:.2f}..{ex.hi[1]:.2f} m")
+        if ex is None:
+            lines.append(f"  [ok] {name}, t = {w.t0:g}-{w.t1:g} s: inside")
+        else:
+            where = (f"agent {ex.agent + 1}'s slot at {ex.axis} = {ex.value:.2f} m, t = {ex.t:g} s, "
+                     f"{ex.outside:.2f} m beyond safety.geofence.{ex.side}[{'xy'.index(ex.axis)}] = {ex.limit:g}")
+            lines.append(f"  [FAIL] {name}, t = {w.t0:g}-{w.t1:g} s: {span}; {where}")
+            reasons.append(f"{name} does not fit in safety.geofence ({box}): {span}; {where}")
+        rows.append({"name": name, "t0": w.t0, "t1": w.t1, "inside": ex is None,
+                     "outside": None if ex is None else {"agent": ex.agent + 1, "t": ex.t, "axis": ex.axis,
+                                                         "side": ex.side, "value": ex.value, "limit": ex.limit,
+                                                         "by": ex.outside}})
+    return {"min": list(g.min), "max": list(g.max), "inside": not reasons, "formations": rows}, lines, reasons
+
+
+def physical_report(cfg, sc) -> tuple[dict, list[str], list[str], list[str]]:
+    """Peak velocity, acceleration and tilt of each formation the config flies against safety.max_*
+    (core.feasibility): (json-able dict, text lines, failure reasons, warnings)."""
+    from .core import feasibility as FE
+
+    s = cfg.safety
+    limits = FE.Limits(max_velocity=s.max_velocity, max_acceleration=s.max_acceleration, max_tilt_deg=s.max_tilt_deg,
+                       max_vertical_velocity=s.max_vertical_velocity if sc.dim == 3 else float("inf"))
+    lines = [f"Physical feasibility (not (10): the motion h_i asks of every agent, sampled as flown; "
+             f"tilt = atan(a_hor / g), g = {FE.G:g} m/s^2):"]
+    ws, notes = flight_windows(cfg, sc)
+    lines += notes
+    checks = FE.check_windows(ws, sc.T, limits, exact=sc.exact)
     reasons, warnings, rows = [], [], []
     for c in checks:
         name, p = _window_name(cfg, c.window), c.peaks
@@ -307,11 +348,22 @@ def cmd_daemon(args) -> int:
         return _err(exc.first())
     if not 1 <= args.id <= cfg.n:
         return _err(f"--id {args.id}: the config has agents 1..{cfg.n}")
+    try:  # 'companion check''s verdicts, before anything touches the vehicle
+        _data, _lines, passed = check_report(cfg)
+        reasons = [] if passed else _data["reasons"]
+    except Exception as exc:  # noqa: BLE001 - a check that cannot run is a refusal, not a traceback
+        passed, reasons = False, [f"the start-up check could not run: {type(exc).__name__}: {exc}"]
+    if not passed and not args.force_fly:
+        for reason in reasons:
+            print(f"companion: error: {args.config}: refusing to fly: {reason}", file=sys.stderr)
+        print(f"companion: error: {args.config}: 'companion check --config {args.config}' shows the details; "
+              f"--force flies it anyway", file=sys.stderr)
+        return 2
     from pathlib import Path
 
     from .daemon import run_daemon
 
-    return run_daemon(cfg, args.id, config_text=Path(args.config).read_text(encoding="utf-8"))
+    return run_daemon(cfg, args.id, config_text=Path(args.config).read_text(encoding="utf-8"), forced=reasons)
 
 
 def cmd_ctl(args) -> int:
@@ -351,6 +403,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"companion {__version__}")
     p.add_argument("--id", type=int, metavar="N", help="run the flight daemon for agent N")
     p.add_argument("--config", metavar="FILE", help="swarm.yaml (with --id)")
+    p.add_argument("--force", dest="force_fly", action="store_true",
+                   help="with --id: fly a config that fails the start-up check ('companion check'), logging every "
+                        "reason as an error")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     ct = sub.add_parser("ctl", help="ground control over zenoh")
     ct.add_argument("action", choices=["takeoff", "start", "land", "hold", "kill", "formation", "status", "monitor"])

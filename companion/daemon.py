@@ -840,8 +840,19 @@ class Daemon:
         ticker = Ticker(self.clock)
         self.stats.started = self.now()
         try:
+            ticker_failed = False
             while not self._exit.is_set():
-                k, late = await ticker.next()
+                try:
+                    k, late = await ticker.next()
+                    ticker_failed = False
+                except Exception as exc:  # the scheduler too: log, land, and tick on a plain sleep of T
+                    if not ticker_failed:
+                        log.exception("tick scheduling failed after tick %d", ticker.k)
+                    ticker_failed = True
+                    self._fire(S.Error(str(exc)), "tick scheduling failed")
+                    await asyncio.sleep(self.T)
+                    k, late = ticker.k + 1, 0.0  # the lateness is unknown
+                    ticker.k = k
                 self.stats.missed = ticker.missed
                 try:
                     await self._tick(k, late)
@@ -868,6 +879,7 @@ def run_daemon(cfg: SwarmConfig, agent_id: int, **kwargs) -> int:
 
     setup_logging(cfg.logging.level, agent_id=agent_id)
     recorder = kwargs.pop("recorder", None)
+    config_text = kwargs.pop("config_text", None)  # for the record only (with logging.record: false, unused)
     if recorder is None and cfg.logging.record:
         from pathlib import Path
 
@@ -880,6 +892,11 @@ def run_daemon(cfg: SwarmConfig, agent_id: int, **kwargs) -> int:
             logging.getLogger("companion").error("cannot create record_dir %s: %s", record_dir, exc)
         path = record_path(record_dir, cfg.swarm, agent_id, time.time())
         recorder = FlightRecorder(path, agent_id=agent_id, swarm=cfg.swarm, T=cfg.T, axes=cfg.axes, metadata={},
-                                  config_text=kwargs.pop("config_text", None))
+                                  config_text=config_text)
+    forced = kwargs.pop("forced", None) or []
     daemon = Daemon(cfg, agent_id, recorder=recorder, notifier=SdNotifier(), **kwargs)
+    for reason in forced:  # --force: flying a config that 'companion check' fails; say so as loudly as we can
+        log.error("--force: flying a config that fails the start-up check: %s", reason)
+        if recorder is not None:
+            recorder.event("forced", reason, time.time())
     return asyncio.run(daemon.run())

@@ -183,3 +183,48 @@ def check_windows(ws: list[Window], T: float, limits: Limits, *, exact: bool = T
         over, near = judge(p, limits, margin)
         out.append(WindowCheck(w, p, over, near))
     return out
+
+
+# ----------------------------------------------------------------- geofence
+
+
+@dataclass(frozen=True)
+class FenceExcursion:
+    """The sample of a window at which h_p lies farthest outside the geofence's horizontal box."""
+
+    agent: int  # 0-based slot of h
+    t: float  # s from the formation's start
+    axis: str  # "x" or "y"
+    side: str  # "min" or "max"
+    value: float  # h_p on that axis, m
+    limit: float  # the fence's bound on that axis, m
+    lo: tuple[float, float]  # the extent of h_p over the window: (x, y) lowest
+    hi: tuple[float, float]  # and highest
+
+    @property
+    def outside(self) -> float:
+        """How far beyond the fence, m."""
+        return abs(self.value - self.limit)
+
+
+def outside_fence(formation: Formation, T: float, t0: float, t1: float, fence_min, fence_max, *,
+                  exact: bool = True, tol: float = 1e-9) -> FenceExcursion | None:
+    """None when every h_i, sampled with ``sample`` at every k T from t0 to t1, lies inside the horizontal
+    box fence_min[:2] <= (x, y) <= fence_max[:2] (bounds included); else where it is farthest out."""
+    if not t1 >= t0:
+        raise ValueError(f"window end {t1!r} before its start {t0!r}")
+    lo_f = np.asarray(fence_min, dtype=float)[:2]
+    hi_f = np.asarray(fence_max, dtype=float)[:2]
+    k = np.arange(int(math.floor(t0 / T + 1e-9)), int(math.ceil(t1 / T - 1e-9)) + 1)
+    hp = sample(formation, k, T, exact=exact).hp[..., :2]  # (K, N, 2)
+    below, above = lo_f - hp, hp - hi_f  # > 0 outside
+    worst = np.maximum(below, above)
+    if not worst.max() > tol:
+        return None
+    s, agent, ax = np.unravel_index(int(np.argmax(worst)), worst.shape)
+    side = "min" if below[s, agent, ax] >= above[s, agent, ax] else "max"
+    limit = lo_f[ax] if side == "min" else hi_f[ax]
+    ext_lo, ext_hi = hp.min(axis=(0, 1)), hp.max(axis=(0, 1))
+    return FenceExcursion(agent=int(agent), t=float(k[s] * T), axis="xy"[ax], side=side,
+                          value=float(hp[s, agent, ax]), limit=float(limit),
+                          lo=(float(ext_lo[0]), float(ext_lo[1])), hi=(float(ext_hi[0]), float(ext_hi[1])))

@@ -274,3 +274,124 @@ def test_check_fails_a_tau_above_tau_max_naming_the_lost_edges_and_by_how_much(t
 def test_check_ignores_a_tau_above_tau_max_between_agents_that_never_hear_each_other(tmp_path, paper_yaml):
     r = run("check", "--config", write(tmp_path, paper_yaml.replace("    - [2, 4, 3]", "    - [2, 4, 9]")))
     assert r.returncode == 0, r.stdout
+
+
+# --------------------------------------------------- the daemon's start-up check
+
+
+def _daemon(capsys, path, *extra):
+    from companion.cli import main
+
+    rc = main(["--id", "1", "--config", path, *extra])
+    out, err = capsys.readouterr()
+    assert "Traceback" not in out + err
+    return rc, err
+
+
+@pytest.fixture
+def no_flight(monkeypatch):
+    """run_daemon replaced: what the daemon would have been started with, nothing flown."""
+    started = []
+
+    def fake(cfg, agent_id, **kw):
+        started.append((cfg, agent_id, kw))
+        return 0
+
+    monkeypatch.setattr("companion.daemon.run_daemon", fake)
+    return started
+
+
+_REFUSED = {
+    "literal sampling": (("sampling: exact", "sampling: literal"),
+                         "refusing to fly: the formation does not meet the feasibility condition (10)"),
+    "no spanning tree": (("- {graph: G1,", "- {graph: G4,"), ("- {graph: G2,", "- {graph: G4,"),
+                         ("- {graph: G3,", "- {graph: G4,"),
+                         "refusing to fly: the union of the graphs over a schedule period has no spanning tree"),
+    "unstable gains": (("k12: -1.0", "k12: 1.0"), "refusing to fly: the closed loop is unstable: spectral radius"),
+    "more tilt than allowed": (("max_tilt_deg: 50.0", "max_tilt_deg: 45.0"),
+                               "refusing to fly: formation: circle needs 9.84 m/s^2 (tilt 45.1 deg) but "
+                               "safety.max_tilt_deg is 45.0"),
+    "formation larger than the geofence": (
+        ("  max_velocity: 3.5", "  geofence: {min: [-0.8, -5.0, 0.0], max: [5.0, 5.0, 3.0]}\n  max_velocity: 3.5"),
+        "refusing to fly: formation: circle does not fit in safety.geofence (x -0.8..5 m, y -5..5 m): h spans "
+        "x -1.00..1.00 m, y -1.00..1.00 m; agent 3's slot at x = -1.00 m, t = 0 s, 0.20 m beyond "
+        "safety.geofence.min[0] = -0.8"),
+    "tau above tau_max": (("    - [1, 2, 1]", "    - [1, 2, 5]"),
+                          "refusing to fly: delays: 2 edges of the topology have tau_ij > delays.tau_max = 3 samples"),
+}
+
+
+@pytest.mark.parametrize("case", list(_REFUSED), ids=list(_REFUSED))
+def test_the_daemon_refuses_a_config_that_fails_the_check_with_the_reason_and_exit_2(tmp_path, paper_yaml, capsys,
+                                                                                    no_flight, case):
+    *edits, expected = _REFUSED[case]
+    text = paper_yaml
+    for old, new in edits:
+        assert old in text
+        text = text.replace(old, new)
+    path = write(tmp_path, text)
+    rc, err = _daemon(capsys, path)
+    assert rc == 2 and not no_flight
+    assert f"companion: error: {path}: {expected}" in err
+    assert "--force flies it anyway" in err
+
+
+@pytest.mark.parametrize("edit, expected", [
+    (("  max_velocity: 3.5", "  geofence: {min: [5.0, -5.0, 0.0], max: [-5.0, 5.0, 3.0]}\n  max_velocity: 3.5"),
+     ":47: safety.geofence.min: must be below safety.geofence.max on every axis, got x: 5 >= -5"),
+    (("  max_velocity: 3.5", "  mocap_land_after: 0.2\n  max_velocity: 3.5"),
+     ":47: safety.mocap_land_after: 0.2 s must be longer than safety.mocap_timeout = 0.3 s"),
+], ids=["geofence min above max", "mocap_land_after below mocap_timeout"])
+def test_the_daemon_refuses_a_cross_field_config_error_with_its_line_and_exit_2(tmp_path, paper_yaml, capsys,
+                                                                                no_flight, edit, expected):
+    rc, err = _daemon(capsys, write(tmp_path, paper_yaml.replace(*edit)))
+    assert rc == 2 and not no_flight
+    (line,) = err.splitlines()
+    assert line.startswith(f"companion: error: swarm.yaml{expected}")
+
+
+def test_the_real_daemon_process_refuses_a_failing_config_without_a_traceback(tmp_path, paper_yaml):
+    r = run("--id", "2", "--config", write(tmp_path, paper_yaml.replace("k12: -1.0", "k12: 1.0")))
+    assert r.returncode == 2, r.stderr
+    assert "refusing to fly: the closed loop is unstable" in r.stderr and "Traceback" not in r.stderr
+    assert r.stdout == ""
+
+
+def test_the_daemon_with_force_flies_a_failing_config_and_is_told_every_reason(tmp_path, paper_yaml, capsys,
+                                                                              no_flight):
+    rc, err = _daemon(capsys, write(tmp_path, paper_yaml.replace("k12: -1.0", "k12: 1.0")), "--force")
+    assert rc == 0 and "refusing" not in err
+    ((cfg, agent_id, kw),) = no_flight
+    assert agent_id == 1 and len(kw["forced"]) == 1 and kw["forced"][0].startswith("the closed loop is unstable")
+
+
+def test_forced_reasons_are_logged_as_errors_when_the_daemon_starts(monkeypatch, paper_yaml, capsys):
+    import logging
+
+    from companion import daemon as D
+    from companion.config import parse_config_text
+    from companion.logsetup import _HANDLER_MARK
+
+    async def no_run(self):
+        return 0
+
+    monkeypatch.setattr(D.Daemon, "run", no_run)
+    cfg = parse_config_text(paper_yaml)
+    cfg = cfg.model_copy(update={"logging": cfg.logging.model_copy(update={"record": False})})
+    try:  # logging.record: false with the config text given (cmd_daemon gives it) must not break the start
+        assert D.run_daemon(cfg, 1, config_text=paper_yaml, forced=["the closed loop is unstable: rho 1.2"]) == 0
+        err = capsys.readouterr().err
+    finally:  # the handler run_daemon installed writes to this test's captured stderr
+        root = logging.getLogger()
+        for h in [h for h in root.handlers if getattr(h, _HANDLER_MARK, False)]:
+            root.removeHandler(h)
+    assert "--force: flying a config that fails the start-up check: the closed loop is unstable: rho 1.2" in err
+
+
+@pytest.mark.parametrize("path", sorted(EXAMPLES.glob("*.yaml")) + [EXAMPLES.parent / "deploy" / "swarm.yaml"],
+                         ids=lambda p: p.name)
+def test_every_example_config_passes_the_start_up_check_and_starts(path, capsys, no_flight):
+    rc, err = _daemon(capsys, str(path))
+    assert rc == 0, err
+    ((_cfg, _id, kw),) = no_flight
+    assert kw["forced"] == []

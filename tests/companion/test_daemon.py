@@ -338,6 +338,33 @@ def test_an_exception_in_a_tick_lands_and_the_loop_keeps_ticking():
     run(go())
 
 
+def test_an_exception_from_the_ticker_lands_and_the_loop_keeps_ticking(monkeypatch):
+    from companion.clock import Ticker
+
+    broken = {"on": False}
+    real_next = Ticker.next
+
+    async def next_or_raise(self):
+        if broken["on"]:
+            raise RuntimeError("injected scheduler bug")
+        return await real_next(self)
+
+    monkeypatch.setattr(Ticker, "next", next_or_raise)
+
+    async def go():
+        async with Fleet(make_config(), ids=[1]) as f:
+            await f.formation()
+            d = f.daemons[1]
+            broken["on"] = True
+            await f.until_phase("FAILSAFE_LAND", 2)
+            ticks = d.stats.ticks
+            await asyncio.sleep(0.5)
+            assert d.stats.ticks >= ticks + 5
+            await f.until(lambda: not d.vehicle.state().in_air, 10, "on the ground")
+            assert not f.tasks[1].done()
+    run(go())
+
+
 def test_zenoh_mocap_poses_in_optitrack_frame_become_the_enu_state():
     async def go():
         cfg = make_config()

@@ -17,6 +17,7 @@ from companion.core.feasibility import (
     Peaks,
     check_windows,
     judge,
+    outside_fence,
     peaks,
     tilt_deg,
     window_peaks,
@@ -120,3 +121,31 @@ def test_an_empty_or_reversed_window_is_an_error():
         window_peaks(circle(4, 1.0, 1.0), T, 2.0, 1.0)
     with pytest.raises(ValueError, match="same shape"):
         peaks(np.zeros((2, 4, 2)), np.zeros((2, 4, 3)))
+
+
+# ----------------------------------------------------------------- geofence
+
+
+def test_a_formation_inside_the_geofence_box_has_no_excursion():
+    assert outside_fence(circle(4, 1.0, 0.5), T, 0.0, 20.0, [-1.0, -1.0, 0.0], [1.0, 1.0, 3.0]) is None
+
+
+def test_a_circle_wider_than_the_geofence_is_outside_by_its_radius_minus_the_fence():
+    ex = outside_fence(circle(4, 2.0, 0.5), T, 0.0, 20.0, [-5.0, -1.5, 0.0], [5.0, 1.5, 3.0])
+    assert ex.axis == "y" and ex.outside == pytest.approx(0.5, abs=1e-3)
+    assert ex.lo == pytest.approx((-2.0, -2.0), abs=1e-3) and ex.hi == pytest.approx((2.0, 2.0), abs=1e-3)
+
+
+def test_the_fence_box_is_horizontal_only_and_a_shape_off_centre_names_its_side():
+    shape = polygon(4, 1.0, center=[3.0, 0.0, 9.0], dim=3)  # z = 9 above the fence's 3 m: not judged
+    ex = outside_fence(shape, T, 0.0, 1.0, [-5.0, -5.0, 0.0], [3.5, 5.0, 3.0])
+    assert (ex.axis, ex.side, ex.limit) == ("x", "max", 3.5)
+    assert ex.value == pytest.approx(4.0) and ex.outside == pytest.approx(0.5)
+
+
+def test_an_entry_from_outside_the_fence_is_outside_though_its_shape_is_inside():
+    shape = circle(4, 1.0, 0.5)
+    start = np.array([[-2.25, -2.5], [-0.75, -2.5], [0.75, -2.5], [2.25, -2.5]])
+    assert outside_fence(shape, T, 0.0, 6.0, [-2.0, -2.0, 0.0], [2.0, 2.0, 3.0]) is None
+    ex = outside_fence(entry(shape, start, 6.0), T, 0.0, 6.0, [-2.0, -2.0, 0.0], [2.0, 2.0, 3.0])
+    assert ex is not None and ex.t == 0.0 and ex.outside == pytest.approx(0.5)
