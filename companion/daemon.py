@@ -45,6 +45,7 @@ from .core.formation import Formation, FormationSequence, sample, started_format
 from .core.protocol import agent_input
 from .core.reference import anchor, reference_step, tracking_setpoint
 from .estimator import VelocityEstimator
+from .logsetup import Throttle
 from .neighbours import NeighbourTable
 from .safety import Geofence, MocapStatus, MocapWatch, SeparationMonitor, clamp_setpoint
 from .safety import Watchdog as StallTimer
@@ -58,6 +59,7 @@ HOLD_I_MAX = 0.3  # m/s: the most the hover's integral term (and its velocity-bi
 HOLD_BIAS_TAU = 0.1  # s: low-pass of the autopilot's velocity-estimate bias the hover corrects
 GROUND_ID = 0  # the ground station's sender id
 GROUND_Z_MAX = 1.5  # m: a ground level measured beyond this before take-off is not trusted
+THROTTLE_S = 5.0  # s: at most one log line per kind of bad network input in this time
 TAKEOVER_SETTLE = 2.0  # s after a mode command before a different autopilot mode counts as a takeover
 
 
@@ -179,6 +181,7 @@ class Daemon:
         self._signals = 0
         self._lost: set[int] = set()  # in-neighbours whose edge went stale
         self._network_down = False  # every peer silent past the neighbour timeout
+        self._throttle = Throttle(THROTTLE_S)  # log lines about network input
         self._missed_reported = 0  # missed deadlines at the last HEALTH
         self._h_cache: dict[int, tuple] = {}
         self._takeover_ticks = 0
@@ -303,13 +306,14 @@ class Daemon:
 
     def _on_cmd(self, key: str, payload: bytes, recv_time: float) -> None:
         # say what was wrong, e.g. a START whose assign= is not a permutation
-        msg, _reason, detail = wire.safe_decode_detail(wire.Kind.CMD, payload, now=recv_time, drops=self.drops)
-        if msg is None:
-            log.warning("command dropped: %s", detail)
+        msg, reason, detail = wire.safe_decode_detail(wire.Kind.CMD, payload, now=recv_time, drops=self.drops)
+        if msg is None:  # a flood of them costs one line per reason every THROTTLE_S, the counters keep each
+            self._throttle.log(log, logging.WARNING, f"cmd:{reason}", "command dropped: %s", detail)
             return
         if msg.sender != GROUND_ID:
             self.drops.record("cmd_not_from_ground")
-            log.warning("command from sender %d ignored: only the ground station (id 0) commands", msg.sender)
+            self._throttle.log(log, logging.WARNING, "cmd:not_from_ground",
+                               "command from sender %d ignored: only the ground station (id 0) commands", msg.sender)
             return
         if not msg.addressed_to(self.id):
             return

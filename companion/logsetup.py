@@ -18,13 +18,15 @@ an agent id is given.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import sys
+import time
 from collections.abc import Mapping
 from datetime import UTC, datetime
 from typing import TextIO
 
-__all__ = ["JournalFormatter", "PlainFormatter", "setup_logging", "syslog_priority"]
+__all__ = ["JournalFormatter", "PlainFormatter", "Throttle", "setup_logging", "syslog_priority"]
 
 _HANDLER_MARK = "_companion_logsetup"
 
@@ -140,3 +142,28 @@ def setup_logging(level: str, *, agent_id: int | None, stream: TextIO | None = N
     root.addHandler(handler)
     root.setLevel(levelno)
     return handler
+
+
+class Throttle:
+    """At most one log line per ``key`` every ``period`` s; the next line says how many were held back.
+
+    For what the network can send at any rate (malformed or unauthorised commands): a flood costs one line
+    per period, not one per message, and nothing is lost from the count (the drop counters keep every one)."""
+
+    def __init__(self, period: float = 5.0, clock=time.monotonic) -> None:
+        self.period = float(period)
+        self.clock = clock
+        self._state: dict[str, tuple[float, int]] = {}
+
+    def log(self, logger: logging.Logger, level: int, key: str, msg: str, *args) -> bool:
+        """Log ``msg % args`` unless ``key`` was logged less than ``period`` ago; True when it was logged."""
+        now = self.clock()
+        last, held = self._state.get(key, (-math.inf, 0))
+        if now - last < self.period:
+            self._state[key] = (last, held + 1)
+            return False
+        if held:
+            msg += f" ({held} more like it in the previous {self.period:g} s not logged)"
+        logger.log(level, msg, *args)
+        self._state[key] = (now, 0)
+        return True

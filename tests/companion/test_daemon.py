@@ -549,3 +549,18 @@ def test_one_silent_agent_is_no_network_loss_for_the_others():
             assert [f.phases()[i] for i in (1, 2, 3)] == ["FORMATION"] * 3
             assert not any(d._network_down for i, d in f.daemons.items() if i != 4)
     run(go())
+
+
+def test_a_flood_of_malformed_commands_logs_a_line_not_a_line_each(caplog):
+    async def go():
+        cfg = make_config()
+        async with Fleet(cfg, ids=[1]) as f:
+            await asyncio.sleep(0.3)
+            for i in range(1000):
+                f.ground.publish(keys.cmd(f.prefix), b"garbage" * 8)
+            await asyncio.sleep(0.5)
+            assert sum(f.daemons[1].drops.as_dict().values()) >= 1000  # every one counted
+    with caplog.at_level("WARNING", logger="companion"):
+        run(go())
+    dropped = [r for r in caplog.records if "command dropped" in r.getMessage()]
+    assert 1 <= len(dropped) <= 2

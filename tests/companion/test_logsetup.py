@@ -131,3 +131,21 @@ def test_journal_stream_matching_the_fd_uses_journal_form():
 
 def test_syslog_priority_for_custom_level_rounds_down_to_known_level():
     assert syslog_priority(logging.INFO + 5) == 6 and syslog_priority(5) == 7
+
+
+def test_throttle_logs_once_per_period_and_counts_what_it_held_back(caplog):
+    import logging
+
+    from companion.logsetup import Throttle
+
+    t = [0.0]
+    th = Throttle(5.0, clock=lambda: t[0])
+    logger = logging.getLogger("companion.test_throttle")
+    with caplog.at_level("WARNING", logger="companion.test_throttle"):
+        logged = [th.log(logger, logging.WARNING, "k", "bad %d", i) for i in range(1000)]
+        t[0] = 5.0
+        th.log(logger, logging.WARNING, "k", "bad %d", 1000)
+        th.log(logger, logging.WARNING, "other", "other kind")
+    assert sum(logged) == 1
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines == ["bad 0", "bad 1000 (999 more like it in the previous 5 s not logged)", "other kind"]
