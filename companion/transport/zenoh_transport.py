@@ -40,6 +40,10 @@ __all__ = ["ZenohTransport", "build_config"]
 
 _log = logging.getLogger("companion.transport.zenoh")
 
+#: Largest payload handed on (bytes). The largest wire message is a HEALTH with 255 edges, about 5 KB;
+#: anything much larger is not ours and is dropped (counted as ``dropped_oversize``) before it is copied.
+MAX_PAYLOAD = 65536
+
 # zenoh error texts end with " at <source file>.rs:<line>." -- not useful to an operator.
 _RS_LOCATION = re.compile(r"\s+at \S+\.rs:\d+\.?\s*$")
 
@@ -255,6 +259,9 @@ class ZenohTransport(Transport):
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh callback thread
             t = time.time()
             try:
+                if len(sample.payload) > MAX_PAYLOAD:  # before copying it: a flood of these costs no memory
+                    self._count("dropped_oversize")
+                    return
                 key = str(sample.key_expr)
                 data = sample.payload.to_bytes()
             except Exception:  # noqa: BLE001 - never raise into zenoh

@@ -475,3 +475,29 @@ def test_query_queryable_round_trip():
             await b.close()
 
     run(main())
+
+
+def test_an_oversized_payload_is_dropped_and_counted_before_it_is_copied():
+    from companion.transport.zenoh_transport import MAX_PAYLOAD
+
+    async def main():
+        ca, cb = mesh_configs(2)
+        a, b = ZenohTransport(ca), ZenohTransport(cb)
+        await a.start()
+        await b.start()
+        try:
+            got: list[bytes] = []
+            b.subscribe(keys.state(PREFIX, 1), lambda k, p, t: got.append(p))
+
+            def tick():
+                a.publish(keys.state(PREFIX, 1), b"small")
+                a.publish(keys.state(PREFIX, 1), b"x" * (MAX_PAYLOAD + 1))
+
+            assert await eventually(lambda: b.stats.get("dropped_oversize", 0) >= 3 and b"small" in got,
+                                    tick=tick, step=0.05)
+            assert all(len(p) <= MAX_PAYLOAD for p in got)
+        finally:
+            await a.close()
+            await b.close()
+
+    run(main())
