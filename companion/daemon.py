@@ -236,7 +236,7 @@ class Daemon:
                 self.mocap = ZenohMocap(self.transport, self.prefix, self.id, self.drops, clock=self.now,
                                         on_pose=on_pose)
         await self.transport.start()
-        self.transport.subscribe(keys.all_states(self.prefix), self._on_state)
+        self.transport.subscribe(keys.all_states(self.prefix), self._on_state, latest=True)
         self.transport.subscribe(keys.cmd(self.prefix), self._on_cmd)
         await self.mocap.start()
         await self.vehicle.connect(cfg.vehicle.connect_timeout)

@@ -33,7 +33,7 @@ class ImpairedTransport(Transport):
     def publish(self, key: str, payload: bytes) -> None:
         self.inner.publish(key, payload)
 
-    def subscribe(self, key_expr: str, handler: Handler) -> None:
+    def subscribe(self, key_expr: str, handler: Handler, latest: bool = False) -> None:
         loop = asyncio.get_running_loop()
 
         def impaired(key: str, payload: bytes, recv_time: float) -> None:
@@ -45,7 +45,7 @@ class ImpairedTransport(Transport):
                 handler(key, payload, recv_time)
             else:
                 loop.call_later(d, lambda: handler(key, payload, time.time()))
-        self.inner.subscribe(key_expr, impaired)
+        self.inner.subscribe(key_expr, impaired, latest=latest)
 
     def declare_queryable(self, key: str, handler: QueryHandler) -> None:
         self.inner.declare_queryable(key, handler)

@@ -31,8 +31,11 @@ class Transport(abc.ABC):
         """Send without blocking; never raises on network trouble (counted, logged)."""
 
     @abc.abstractmethod
-    def subscribe(self, key_expr: str, handler: Handler) -> None:
-        """Call handler(key, payload, receive_time) in the loop thread for each sample."""
+    def subscribe(self, key_expr: str, handler: Handler, latest: bool = False) -> None:
+        """Call handler(key, payload, receive_time) in the loop thread for each sample.
+
+        ``latest``: every sample while the loop keeps up; once a backlog builds (a flood), only the newest
+        per key waits for the loop, so a flood costs the loop one call per key per turn, not one per sample."""
 
     @abc.abstractmethod
     def declare_queryable(self, key: str, handler: QueryHandler) -> None:

@@ -214,7 +214,8 @@ class MemoryTransport(Transport):
                     self.stats["callback_errors"] += 1
                     _log.exception("subscriber handler for %r raised", key)
 
-    def subscribe(self, key_expr: str, handler: Handler) -> None:
+    def subscribe(self, key_expr: str, handler: Handler, latest: bool = False) -> None:
+        # in-process delivery is already one call per sample in the loop; ``latest`` changes nothing here
         self._require_open(f"subscribe {key_expr!r}")
         if not valid_key(key_expr):
             raise TransportError(f"cannot subscribe to {key_expr!r}: not a valid key expression")

@@ -43,6 +43,8 @@ _log = logging.getLogger("companion.transport.zenoh")
 #: Largest payload handed on (bytes). The largest wire message is a HEALTH with 255 edges, about 5 KB;
 #: anything much larger is not ours and is dropped (counted as ``dropped_oversize``) before it is copied.
 MAX_PAYLOAD = 65536
+#: ``subscribe(latest=True)``: samples waiting for the loop beyond which only the newest per key is kept.
+LATEST_BACKLOG = 64
 
 # zenoh error texts end with " at <source file>.rs:<line>." -- not useful to an operator.
 _RS_LOCATION = re.compile(r"\s+at \S+\.rs:\d+\.?\s*$")
@@ -251,10 +253,25 @@ class ZenohTransport(Transport):
             return
         self._count("published")
 
-    def subscribe(self, key_expr: str, handler: Handler) -> None:
+    def subscribe(self, key_expr: str, handler: Handler, latest: bool = False) -> None:
         session = self._require_session(f"subscribe {key_expr!r}")
         loop = self._loop
         assert loop is not None
+        pending: dict[str, tuple[bytes, float]] = {}  # latest: the newest sample per key not yet handed on
+        pending_lock = threading.Lock()
+        inflight = [0]  # latest: samples handed to the loop and not yet run
+
+        def drain() -> None:  # loop thread
+            with pending_lock:
+                items = list(pending.items())
+                pending.clear()
+            for key, (data, t) in items:
+                self._dispatch(handler, key, data, t)
+
+        def one(key: str, data: bytes, t: float) -> None:  # loop thread
+            with pending_lock:
+                inflight[0] -= 1
+            self._dispatch(handler, key, data, t)
 
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh callback thread
             t = time.time()
@@ -268,8 +285,26 @@ class ZenohTransport(Transport):
                 self._count("callback_errors")
                 return
             self._count("received")
+            if latest:  # every sample while the loop keeps up; past a backlog, the newest per key only
+                with pending_lock:
+                    flood = inflight[0] >= LATEST_BACKLOG
+                    if flood:
+                        first = not pending
+                        if key in pending:
+                            self._count("coalesced")
+                        pending[key] = (data, t)
+                    else:
+                        inflight[0] += 1
+                if flood and not first:
+                    return
             try:
-                loop.call_soon_threadsafe(self._dispatch, handler, key, data, t)
+                if latest:
+                    if flood:
+                        loop.call_soon_threadsafe(drain)
+                    else:
+                        loop.call_soon_threadsafe(one, key, data, t)
+                else:
+                    loop.call_soon_threadsafe(self._dispatch, handler, key, data, t)
             except RuntimeError:  # the loop is closed: nobody left to hand it to
                 self._count("dropped_loop_closed")
 

@@ -501,3 +501,29 @@ def test_an_oversized_payload_is_dropped_and_counted_before_it_is_copied():
             await b.close()
 
     run(main())
+
+
+def test_a_latest_subscription_coalesces_a_flood_per_key_and_keeps_the_newest():
+    async def main():
+        ca, cb = mesh_configs(2)
+        a, b = ZenohTransport(ca), ZenohTransport(cb)
+        await a.start()
+        await b.start()
+        try:
+            calls: list[bytes] = []
+            b.subscribe(keys.all_states(PREFIX), lambda k, p, t: calls.append(p), latest=True)
+            assert await eventually(lambda: bool(calls), tick=lambda: a.publish(keys.state(PREFIX, 1), b"hello"),
+                                    step=0.05)
+            calls.clear()
+            for i in range(5000):  # as fast as zenoh takes them, the loop blocked meanwhile
+                a.publish(keys.state(PREFIX, 1), b"%d" % i)
+            time.sleep(0.5)  # the loop does not run: everything arrives in the callback thread
+            await asyncio.sleep(0.2)
+            assert calls and calls[-1] == b"4999"  # the newest is handed on
+            assert len(calls) < 100  # not one loop call per sample
+            assert b.stats.get("coalesced", 0) > 4000
+        finally:
+            await a.close()
+            await b.close()
+
+    run(main())
