@@ -270,6 +270,9 @@ class SafetyConfig(Strict):
     watchdog_timeout: Positive = Field(0.2, description="loop stalled this long: safe setpoint (s)")
     clock_offset_warn: Positive = Field(0.01, description="warn when a peer's clock is off by more (s), beyond "
                                                           "the sample's own uncertainty (half its round trip)")
+    clock_offset_max: Positive = Field(
+        0.025, description="START is refused while this agent's clock is off the swarm's by more (s): most peers "
+                           "then see its states in the future or late (half a sample at 20 Hz)")
     clock_max_round_trip: Positive = Field(
         0.05, description="clock-offset samples whose round trip is longer are rejected, never used (s): they bound "
                           "the offset only to +- half of it, and long round trips come from queueing, when the two "

@@ -324,6 +324,13 @@ class Daemon:
                 self.ground_z = self._ground_level()
             self._post(S.CmdTakeoff(self.altitude), "ground: takeoff")
         elif msg.command == C.START:
+            skew = self._own_clock_skew()
+            if skew is not None:
+                log.warning("START refused: this agent's clock is %+.3f s off the swarm's (median over its peers; "
+                            "safety.clock_offset_max %.3f s): fix its time sync (chrony) first", skew,
+                            self.cfg.safety.clock_offset_max)
+                self.drops.record("clock_skew")
+                return
             slots = msg.assignment
             if slots is not None and len(slots) != self.cfg.n:
                 log.warning("START rejected: %s assigns %d slots, the swarm has %d agents", msg.payload, len(slots),
@@ -805,6 +812,17 @@ class Daemon:
                                   "edges": [e.__dict__ for e in self.neighbours.stats(k, active)]}, self.now())
         if self.notifier is not None:
             self.notifier.status(f"{self.sm.phase.name} k={k} jitter_p99={s['jitter_ms']['p99']:.2f}ms")
+
+    def _own_clock_skew(self) -> float | None:
+        """Our clock minus the swarm's (s) when more than half the peers with an estimate see it beyond
+        safety.clock_offset_max (the odd one out is this agent), else None."""
+        if self.sync is None:
+            return None
+        offsets = [o for o, _, _ in self.sync.offsets().values()]  # peer minus ours
+        bound = self.cfg.safety.clock_offset_max
+        if not offsets or sum(abs(o) > bound for o in offsets) * 2 <= len(offsets):
+            return None
+        return -float(np.median(offsets))
 
     def _worst_offset(self) -> float:
         """The peer clock offset of largest magnitude (s), 0 before any estimate."""

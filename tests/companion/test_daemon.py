@@ -564,3 +564,26 @@ def test_a_flood_of_malformed_commands_logs_a_line_not_a_line_each(caplog):
         run(go())
     dropped = [r for r in caplog.records if "command dropped" in r.getMessage()]
     assert 1 <= len(dropped) <= 2
+
+
+def test_an_agent_whose_clock_is_off_the_swarms_refuses_start_and_the_others_fly(caplog):
+    async def go():
+        cfg = make_config()
+        bus = MemoryBus()
+        f = Fleet(cfg, ids=[1, 2, 3], bus=bus)
+        f.daemons[3] = type(f.daemons[1])(cfg, 3, transport=bus.transport("agent3b"),
+                                          clock=lambda: time.time() + 0.3)
+        async with f:
+            await f.until(lambda: len(f.daemons[3].sync.offsets()) == 2 and len(f.daemons[1].sync.offsets()) == 2,
+                          8, "offset estimates")
+            assert f.daemons[3]._own_clock_skew() == pytest.approx(0.3, abs=0.01)
+            assert f.daemons[1]._own_clock_skew() is None  # one peer of two off: not this agent's clock
+            await f.takeoff()
+            f.cmd(wire.Command.START, epoch=time.time() + 0.5)
+            await f.until_phase("FORMATION", 5, ids=[1, 2])
+            await asyncio.sleep(0.5)
+            assert f.phases()[3] == "HOVER"
+            assert f.daemons[3].drops.as_dict().get("clock_skew", 0) >= 1
+    with caplog.at_level("WARNING", logger="companion"):
+        run(go())
+    assert any("START refused: this agent's clock is +0.300 s off" in r.getMessage() for r in caplog.records)
