@@ -504,6 +504,8 @@ def test_an_oversized_payload_is_dropped_and_counted_before_it_is_copied():
 
 
 def test_a_latest_subscription_coalesces_a_flood_per_key_and_keeps_the_newest():
+    from companion.transport.zenoh_transport import LATEST_BACKLOG
+
     async def main():
         ca, cb = mesh_configs(2)
         a, b = ZenohTransport(ca), ZenohTransport(cb)
@@ -514,14 +516,23 @@ def test_a_latest_subscription_coalesces_a_flood_per_key_and_keeps_the_newest():
             b.subscribe(keys.all_states(PREFIX), lambda k, p, t: calls.append(p), latest=True)
             assert await eventually(lambda: bool(calls), tick=lambda: a.publish(keys.state(PREFIX, 1), b"hello"),
                                     step=0.05)
-            calls.clear()
-            for i in range(5000):  # as fast as zenoh takes them, the loop blocked meanwhile
-                a.publish(keys.state(PREFIX, 1), b"%d" % i)
-            time.sleep(0.5)  # the loop does not run: everything arrives in the callback thread
             await asyncio.sleep(0.2)
-            assert calls and calls[-1] == b"4999"  # the newest is handed on
-            assert len(calls) < 100  # not one loop call per sample
-            assert b.stats.get("coalesced", 0) > 4000
+            calls.clear()
+            received0 = b.stats.get("received", 0)
+            for i in range(5000):  # as fast as zenoh takes them; the loop does not run meanwhile
+                a.publish(keys.state(PREFIX, 1), b"%d" % i)
+            last, stable_since, deadline = -1, time.monotonic(), time.monotonic() + 20
+            while time.monotonic() < deadline and time.monotonic() - stable_since < 0.5:  # until arrivals stop
+                n = b.stats.get("received", 0)
+                if n != last:
+                    last, stable_since = n, time.monotonic()
+                time.sleep(0.02)
+            arrived = last - received0
+            assert arrived > 1000  # loopback drops only under congestion
+            await asyncio.sleep(0.2)  # now the loop runs what waited for it
+            assert len(calls) <= LATEST_BACKLOG + 1  # not one loop call per sample
+            assert int(calls[-1]) == max(int(c) for c in calls)  # the newest is handed on last
+            assert b.stats.get("coalesced", 0) >= arrived - LATEST_BACKLOG - 1
         finally:
             await a.close()
             await b.close()
