@@ -181,6 +181,7 @@ class Daemon:
         self._signals = 0
         self._lost: set[int] = set()  # in-neighbours whose edge went stale
         self._network_down = False  # every peer silent past the neighbour timeout
+        self._clock_unsynced = False  # a peer clock offset beyond safety.clock_offset_warn, at the last HEALTH
         self._throttle = Throttle(THROTTLE_S)  # log lines about network input
         self._missed_reported = 0  # missed deadlines at the last HEALTH
         self._h_cache: dict[int, tuple] = {}
@@ -756,7 +757,7 @@ class Daemon:
             f |= wire.HealthFlag.NEIGHBOUR_LOST
         if self.stats.missed > self._missed_reported:
             f |= wire.HealthFlag.DEADLINE_MISSED  # since the last HEALTH
-        if abs(self._worst_offset()) > self.cfg.safety.clock_offset_warn:
+        if self._clock_unsynced:  # worked out once a second, with HEALTH (the estimate scans a window)
             f |= wire.HealthFlag.CLOCK_UNSYNCED
         return f
 
@@ -790,6 +791,7 @@ class Daemon:
         self._lost = (self._lost | lost) - back
 
     def _publish_health(self, k: int, mode) -> None:
+        self._clock_unsynced = abs(self._worst_offset()) > self.cfg.safety.clock_offset_warn
         active = set()
         if self.k0 is not None and self.sm.phase == S.Phase.FORMATION:
             active = {e.j for e in self.neighbours.edges(k, self._in_neighbours(k - self.k0), self.now()) if e.used}
