@@ -69,7 +69,7 @@ def check_report(cfg, plant=None) -> tuple[dict, list[str], bool]:
     ``plant``: (MultirotorParams, label), from plantcheck.load_plant, to also decide stability with that
     vehicle model inside the loop."""
     from .core.formation import max_feasibility_defect
-    from .core.stability import check
+    from .core.stability import check, jsr_verdict
     from .scenario import build
 
     sc = build(cfg)
@@ -100,9 +100,7 @@ def check_report(cfg, plant=None) -> tuple[dict, list[str], bool]:
     elif nv.jsr_products > 1:
         lines.append(f"  arbitrary switching among the graphs with dwell >= {nv.dwell} samples: joint spectral radius "
                      f"per step in [{nv.jsr_lower:.6f}, {nv.jsr_upper:.6f}] ({nv.jsr_products} products)"
-                     + (" => stable under any such switching" if nv.jsr_upper < 1 else
-                        " => some switching sequence does not converge" if nv.jsr_lower >= 1 - 1e-12 else
-                        " => inconclusive"))
+                     + f" => {jsr_verdict(nv.jsr_lower, nv.jsr_upper)}")
     else:
         lines.append("  fixed topology: no switching to bound")
     for note in nv.notes:

@@ -425,8 +425,7 @@ class ControlConfig(Strict):
 
     def tracking(self):
         from .core.reference import Tracking
-        return Tracking(kp=self.kp, ki=self.ki, lead=self.lead, shift=self.shift, ff=self.ff, jerk=self.jerk,
-                        anchor=self.anchor, i_max=self.i_max)
+        return Tracking(**self.model_dump(exclude={"mode"}))
 
 
 class SimConfig(Strict):

@@ -818,17 +818,19 @@ class Daemon:
     def _own_clock_skew(self) -> float | None:
         """Our clock minus the swarm's (s) when more than half the peers with an estimate see it beyond
         safety.clock_offset_max (the odd one out is this agent), else None."""
-        if self.sync is None:
-            return None
-        offsets = [o for o, _, _ in self.sync.offsets().values()]  # peer minus ours
+        offsets = self._peer_offsets()
         bound = self.cfg.safety.clock_offset_max
         if not offsets or sum(abs(o) > bound for o in offsets) * 2 <= len(offsets):
             return None
         return -float(np.median(offsets))
 
+    def _peer_offsets(self) -> list[float]:
+        """Each peer's clock minus ours (s), for the peers with an estimate."""
+        return [o for o, _, _ in self.sync.offsets().values()] if self.sync is not None else []
+
     def _worst_offset(self) -> float:
         """The peer clock offset of largest magnitude (s), 0 before any estimate."""
-        offsets = [o for o, _, _ in self.sync.offsets().values()] if self.sync is not None else []
+        offsets = self._peer_offsets()
         return float(max(offsets, key=abs)) if offsets else 0.0
 
     def _rate(self) -> float:

@@ -10,6 +10,7 @@ import math
 import time
 from pathlib import Path
 
+from .core.stability import jsr_verdict
 from .models.multirotor import MultirotorParams
 
 
@@ -96,9 +97,7 @@ def vehicle_report(cfg, sc, params: MultirotorParams, label: str) -> tuple[dict,
         if v.jsr_products > 1:
             lines.append(f"    arbitrary switching with dwell >= {v.dwell} samples: joint spectral radius per step in "
                          f"[{v.jsr_lower:.6f}, {v.jsr_upper:.6f}] ({v.jsr_products} products)"
-                         + (" => stable under any such switching" if v.jsr_upper < 1 else
-                            " => some switching sequence does not converge" if v.jsr_lower >= 1 - 1e-12 else
-                            " => inconclusive"))
+                         + f" => {jsr_verdict(v.jsr_lower, v.jsr_upper)}")
         lines += [f"    note: {note}" for note in v.notes]
         if not v.stable:
             reasons.append(

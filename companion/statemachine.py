@@ -542,6 +542,9 @@ FAILSAFE_EVENTS: Final[tuple[type[Event], ...]] = (
     LoopStalled, Error, Shutdown, CmdKill, NetworkLost,
 )
 
+#: The hold cause each recovery event clears.
+_RECOVERED_CAUSE: Final = {MocapRecovered: "MocapLost", NetworkRecovered: "NetworkLost"}
+
 #: Events that put the vehicle into HOLD; their class name is recorded as a hold cause.
 _HOLD_CAUSES: Final = (MocapLost, GeofenceBreach, SeparationViolation, LoopStalled, NetworkLost)
 
@@ -724,20 +727,18 @@ def _hover_offboard(sm: FlightStateMachine, ev: Event) -> str | None:
     return None if sm.hover_offboard else "the autopilot hovers on its own (vehicle.hover: autopilot)"
 
 
-def _mocap_only(sm: FlightStateMachine, ev: Event) -> str | None:
-    return None if sm.hold_causes == {"MocapLost"} else f"holding for {sorted(sm.hold_causes)}"
+def _only_cause(cause: str) -> Guard:
+    """Guard: ``cause`` is the hold's only remaining cause (its recovery may leave the hold)."""
+    def guard(sm: FlightStateMachine, ev: Event) -> str | None:
+        return None if sm.hold_causes == {cause} else f"holding for {sorted(sm.hold_causes)}"
+    return guard
 
 
-def _mocap_hold(sm: FlightStateMachine, ev: Event) -> str | None:
-    return None if "MocapLost" in sm.hold_causes else "the hold was not entered for mocap"
-
-
-def _network_only(sm: FlightStateMachine, ev: Event) -> str | None:
-    return None if sm.hold_causes == {"NetworkLost"} else f"holding for {sorted(sm.hold_causes)}"
-
-
-def _network_hold(sm: FlightStateMachine, ev: Event) -> str | None:
-    return None if "NetworkLost" in sm.hold_causes else "the hold was not entered for the network"
+def _one_cause(cause: str, what: str) -> Guard:
+    """Guard: ``cause`` is one of the hold's causes (its recovery drops it, the others keep the hold)."""
+    def guard(sm: FlightStateMachine, ev: Event) -> str | None:
+        return None if cause in sm.hold_causes else f"the hold was not entered for {what}"
+    return guard
 
 
 def _link_lost(sm: FlightStateMachine, ev: Event) -> str | None:
@@ -754,10 +755,10 @@ GUARDS: Final[dict[str, Guard]] = {
     "takeoff_ok": _takeoff_ok,
     "start_ok": _start_ok,
     "hover_offboard": _hover_offboard,
-    "mocap_only": _mocap_only,
-    "mocap_hold": _mocap_hold,
-    "network_only": _network_only,
-    "network_hold": _network_hold,
+    "mocap_only": _only_cause("MocapLost"),
+    "mocap_hold": _one_cause("MocapLost", "mocap"),
+    "network_only": _only_cause("NetworkLost"),
+    "network_hold": _one_cause("NetworkLost", "the network"),
     "link_lost": _link_lost,
     "pilot_flying": _pilot_flying,
 }
@@ -1007,10 +1008,8 @@ class FlightStateMachine:
                 self.hold_causes.add(cause)
                 if cause != "MocapLost" and self.hold_deadline is None and self.hold_before_land is not None:
                     self.hold_deadline = now + self.hold_before_land
-            elif isinstance(event, MocapRecovered):
-                self.hold_causes.discard("MocapLost")
-            elif isinstance(event, NetworkRecovered):
-                self.hold_causes.discard("NetworkLost")
+            elif type(event) in _RECOVERED_CAUSE:
+                self.hold_causes.discard(_RECOVERED_CAUSE[type(event)])
         elif src is Phase.HOLD:
             self.hold_causes, self.hold_since, self.hold_deadline = set(), None, None
         if dst is not Phase.FORMATION and src is Phase.FORMATION:

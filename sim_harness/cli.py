@@ -196,7 +196,7 @@ def cmd_fit(args) -> int:
 
     from companion.record import RecordError
 
-    from .fit import FitError, fit
+    from .fit import FITTED, FitError, fit
 
     missing = [p for p in args.records if not Path(p).is_file()]
     if missing:
@@ -212,8 +212,7 @@ def cmd_fit(args) -> int:
     print(f"control (reference mode, (R2) inverting this vehicle): ff: {1 + p.vel_d_acc:.2f}, "
           f"jerk: {p.attitude_time_constant:.2f}")
     if args.out:
-        fields = {name: round(float(getattr(p, name)), 4) for name in
-                  ("attitude_time_constant", "vel_p_acc", "vel_d_acc", "vel_i_acc")}
+        fields = {name: round(float(getattr(p, name)), 4) for name in FITTED}
         Path(args.out).write_text(
             f"# sim-harness fit of {len(args.records)} record(s): position rms {res.rms * 100:.1f} cm over "
             f"{res.windows} windows of {args.window:g} s (stock parameters: {res.rms_default * 100:.1f} cm)\n"

@@ -286,11 +286,14 @@ class RigidEntry(Formation):
         phi = (1 - x) - 0.5 + x ** 6 - 3 * x ** 5 + 2.5 * x ** 4
         return self.shape.phase + self.shape.rotation_rate * (np.maximum(t, 0.0) + self.duration * phi)
 
+    def _R0(self) -> np.ndarray:
+        """R_z(theta(0)): the frame the entry starts in."""
+        return _rotation_z(np.atleast_1d(self.theta(0.0)), self.shape.dim)[0]
+
     def positions(self, t):
         t = np.atleast_1d(np.asarray(t, dtype=float))
         f = self.shape
-        R0 = _rotation_z(np.atleast_1d(self.theta(0.0)), f.dim)[0]
-        q0 = (np.asarray(self.start, dtype=float) - f.center) @ R0  # rows R0^T (start_i - c)
+        q0 = (np.asarray(self.start, dtype=float) - f.center) @ self._R0()  # rows R0^T (start_i - c)
         w = smootherstep(t / self.duration)[:, None, None]
         q = (1 - w) * q0 + w * f.offsets
         R = _rotation_z(self.theta(t), f.dim)
@@ -299,9 +302,7 @@ class RigidEntry(Formation):
     def start_slots(self) -> np.ndarray:
         """Where the slots are in the frame the entry starts in, R_z(theta(0)) o_i + c: what the agents'
         start positions are assigned to (straight lines in that frame are the paths flown)."""
-        f = self.shape
-        R0 = _rotation_z(np.atleast_1d(self.theta(0.0)), f.dim)[0]
-        return f.offsets @ R0.T + f.center
+        return self.shape.offsets @ self._R0().T + self.shape.center
 
 
 def entry(formation: Formation, start: np.ndarray, duration: float) -> Formation:

@@ -165,6 +165,15 @@ def _quotient_basis(mats: list[np.ndarray], n: int, tau_max: int) -> np.ndarray 
     return None
 
 
+def jsr_verdict(lower: float, upper: float) -> str:
+    """What joint-spectral-radius bounds per step say about arbitrary switching."""
+    if upper < 1:
+        return "stable under any such switching"
+    if lower >= 1 - 1e-12:
+        return "some switching sequence does not converge"
+    return "inconclusive"
+
+
 def spectral_radius(M: np.ndarray) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(M)))) if M.size else 0.0
 

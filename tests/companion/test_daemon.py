@@ -17,6 +17,16 @@ def run(coro):
     return asyncio.run(asyncio.wait_for(coro, 90))
 
 
+NAMES = ("agent1", "agent2", "agent3", "agent4", "ground")
+
+
+def _silence(bus: MemoryBus, name: str) -> None:
+    """Nobody else on the bus hears ``name`` any more."""
+    for other in NAMES:
+        if other != name:
+            bus.set_link(name, other, drop=1.0)
+
+
 def test_four_daemons_take_off_fly_the_formation_and_land():
     async def go():
         cfg = make_config()
@@ -90,8 +100,7 @@ def test_lost_neighbour_loses_its_edge_while_the_formation_goes_on():
         async with Fleet(cfg, bus=bus) as f:
             await f.formation()
             await asyncio.sleep(0.5)
-            for other in ("agent1", "agent2", "agent3", "ground"):
-                bus.set_link("agent4", other, drop=1.0)
+            _silence(bus, "agent4")
             d1 = f.daemons[1]
             await f.until(lambda: d1.neighbours.edges(d1.clock.k_now(), {4: 1.0}, time.time())[0].why == "stale",
                           3, "stale edge")
@@ -491,8 +500,7 @@ def test_a_lost_neighbour_is_logged_once_and_flagged_in_health(caplog):
         async with Fleet(cfg, bus=bus) as f:
             await f.formation()
             await asyncio.sleep(0.5)
-            for other in ("agent1", "agent2", "agent3", "ground"):
-                bus.set_link("agent4", other, drop=1.0)
+            _silence(bus, "agent4")
             d1 = f.daemons[1]  # hears agent 4 in G1 (the directed ring)
             await f.until(lambda: 4 in d1._lost, 8, "agent 4 lost")
             assert d1._flags() & wire.HealthFlag.NEIGHBOUR_LOST
@@ -522,11 +530,8 @@ def test_a_silent_network_holds_every_agent_then_lands_it(caplog):
         async with Fleet(cfg, bus=bus) as f:
             await f.formation()
             await asyncio.sleep(0.5)
-            names = ["agent1", "agent2", "agent3", "agent4", "ground"]
-            for a in names:  # the router goes down: nobody hears anybody
-                for b in names:
-                    if a != b:
-                        bus.set_link(a, b, drop=1.0)
+            for name in NAMES:  # the router goes down: nobody hears anybody
+                _silence(bus, name)
             await f.until(lambda: all(p == "HOLD" for p in f.phases().values()), 5, "all holding")
             assert all("NetworkLost" in d.sm.hold_causes for d in f.daemons.values())
             await f.until(lambda: all(p in ("FAILSAFE_LAND", "LANDED", "CONNECTED") for p in f.phases().values()),
@@ -543,8 +548,7 @@ def test_one_silent_agent_is_no_network_loss_for_the_others():
         async with Fleet(cfg, bus=bus) as f:
             await f.formation()
             await asyncio.sleep(0.5)
-            for other in ("agent1", "agent2", "agent3", "ground"):
-                bus.set_link("agent4", other, drop=1.0)
+            _silence(bus, "agent4")
             await asyncio.sleep(2.0)
             assert [f.phases()[i] for i in (1, 2, 3)] == ["FORMATION"] * 3
             assert not any(d._network_down for i, d in f.daemons.items() if i != 4)

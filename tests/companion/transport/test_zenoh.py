@@ -6,6 +6,7 @@ Static endpoints on 127.0.0.1 with free ports, multicast scouting off.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import signal
@@ -51,6 +52,20 @@ def mesh_configs(n: int) -> list[TransportConfig]:
     ports = [free_port() for _ in range(n)]
     return [TransportConfig(mode="peer", listen=[ep(ports[i])], connect=[ep(p) for p in ports[:i]])
             for i in range(n)]
+
+
+@contextlib.asynccontextmanager
+async def two_transports():
+    """Two started ZenohTransports on one loopback mesh, closed afterwards."""
+    ca, cb = mesh_configs(2)
+    a, b = ZenohTransport(ca), ZenohTransport(cb)
+    await a.start()
+    await b.start()
+    try:
+        yield a, b
+    finally:
+        await a.close()
+        await b.close()
 
 
 async def eventually(cond, timeout: float = 5.0, step: float = 0.02, tick=None) -> bool:
@@ -140,11 +155,7 @@ def test_bad_endpoint_raises_naming_the_key():
 
 def test_two_peers_exchange_states_in_the_loop_thread():
     async def main():
-        ca, cb = mesh_configs(2)
-        a, b = ZenohTransport(ca), ZenohTransport(cb)
-        await a.start()
-        await b.start()
-        try:
+        async with two_transports() as (a, b):
             loop_thread = threading.get_ident()
             got: list[tuple[str, bytes, float, int, float]] = []
             sent: dict[bytes, float] = {}
@@ -186,9 +197,6 @@ def test_two_peers_exchange_states_in_the_loop_thread():
                   f"max {max(lat) * 1e3:.3f} ms over {len(lat)} samples")
             assert a.stats["published"] >= 20 and a.stats["publish_errors"] == 0
             assert b.stats["received"] >= 18 and b.stats["callback_errors"] == 0
-        finally:
-            await a.close()
-            await b.close()
 
     run(main())
 
@@ -442,11 +450,7 @@ def test_router_refuses_a_taken_port():
 
 def test_query_queryable_round_trip():
     async def main():
-        ca, cb = mesh_configs(2)
-        a, b = ZenohTransport(ca), ZenohTransport(cb)
-        await a.start()
-        await b.start()
-        try:
+        async with two_transports() as (a, b):
             seen = []
             a.declare_queryable(keys.time(PREFIX, 1), lambda k, p: (seen.append((k, p)), p[::-1])[1])
             b.declare_queryable(keys.time(PREFIX, 2), lambda k, p: b"two")
@@ -470,9 +474,6 @@ def test_query_queryable_round_trip():
             assert await b.query(keys.time(PREFIX, 9), b"x", timeout=1.0) == []  # nobody serves it
             assert await b.query(keys.time(PREFIX, 3), b"x", timeout=1.0) == []
             assert time.monotonic() - t0 < 2.5
-        finally:
-            await a.close()
-            await b.close()
 
     run(main())
 
@@ -481,11 +482,7 @@ def test_an_oversized_payload_is_dropped_and_counted_before_it_is_copied():
     from companion.transport.zenoh_transport import MAX_PAYLOAD
 
     async def main():
-        ca, cb = mesh_configs(2)
-        a, b = ZenohTransport(ca), ZenohTransport(cb)
-        await a.start()
-        await b.start()
-        try:
+        async with two_transports() as (a, b):
             got: list[bytes] = []
             b.subscribe(keys.state(PREFIX, 1), lambda k, p, t: got.append(p))
 
@@ -496,9 +493,6 @@ def test_an_oversized_payload_is_dropped_and_counted_before_it_is_copied():
             assert await eventually(lambda: b.stats.get("dropped_oversize", 0) >= 3 and b"small" in got,
                                     tick=tick, step=0.05)
             assert all(len(p) <= MAX_PAYLOAD for p in got)
-        finally:
-            await a.close()
-            await b.close()
 
     run(main())
 
@@ -507,11 +501,7 @@ def test_a_latest_subscription_coalesces_a_flood_per_key_and_keeps_the_newest():
     from companion.transport.zenoh_transport import LATEST_BACKLOG
 
     async def main():
-        ca, cb = mesh_configs(2)
-        a, b = ZenohTransport(ca), ZenohTransport(cb)
-        await a.start()
-        await b.start()
-        try:
+        async with two_transports() as (a, b):
             calls: list[bytes] = []
             b.subscribe(keys.all_states(PREFIX), lambda k, p, t: calls.append(p), latest=True)
             assert await eventually(lambda: bool(calls), tick=lambda: a.publish(keys.state(PREFIX, 1), b"hello"),
@@ -533,8 +523,5 @@ def test_a_latest_subscription_coalesces_a_flood_per_key_and_keeps_the_newest():
             assert len(calls) <= LATEST_BACKLOG + 1  # not one loop call per sample
             assert int(calls[-1]) == max(int(c) for c in calls)  # the newest is handed on last
             assert b.stats.get("coalesced", 0) >= arrived - LATEST_BACKLOG - 1
-        finally:
-            await a.close()
-            await b.close()
 
     run(main())
