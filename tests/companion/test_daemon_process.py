@@ -42,9 +42,12 @@ def test_two_daemons_exchange_states_over_zenoh(swarm_of):
     s = swarm_of(2)
     s.start()
 
+    def steady(v) -> bool:  # the delay statistics are a window of recent samples: past the start-up's CPU burst
+        return (len(v.health) == 2 and all(len(h.edges) == 1 for h, _ in v.health.values())
+                and all(0 < h.edges[0].mean_ms < 20 for h, _ in v.health.values()))
+
     async def go():
-        view = await s.wait_for(lambda v: len(v.health) == 2 and all(len(h.edges) == 1 for h, _ in v.health.values()),
-                                30)
+        view = await s.wait_for(steady, 30)
         for i, (h, _) in view.health.items():
             (edge,) = h.edges
             assert edge.neighbour == 3 - i
