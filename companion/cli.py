@@ -456,7 +456,40 @@ def build_parser() -> argparse.ArgumentParser:
     mb.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGTERM)")
     mb.add_argument("--stats", metavar="FILE", help="write the exit statistics as JSON")
     mb.set_defaults(func=cmd_mocap_bridge)
+    ky = sub.add_parser("keys", help="the swarm's certificates (mutual TLS, access control, signed commands)")
+    ksub = ky.add_subparsers(dest="keys_command", metavar="ACTION", required=True)
+    ki = ksub.add_parser("init", help="create the swarm CA, a key + certificate per drone, ground, router and "
+                                      "mocap bridge, and the router's zenoh config router.json5")
+    ki.add_argument("--config", required=True, metavar="FILE", help="swarm.yaml (agents, key prefix, security.keys)")
+    ki.add_argument("--dir", metavar="DIR", help="where to write (default: the config's security.keys)")
+    ki.add_argument("--host", action="append", default=[], metavar="NAME|IP",
+                    help="a name or address the router is reached at (repeatable; localhost and 127.0.0.1 always)")
+    ki.add_argument("--listen", default="tls/0.0.0.0:7447", metavar="ENDPOINT", help="router.json5's listen endpoint")
+    ki.add_argument("--days", type=int, default=3650, help="certificate lifetime (default 3650)")
+    ki.set_defaults(func=cmd_keys_init)
     return p
+
+
+def cmd_keys_init(args) -> int:
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        return _err(exc.first())
+    if args.days < 1:
+        return _err(f"--days {args.days}: expected at least 1")
+    from . import security
+
+    directory = args.dir or cfg.security.keys
+    ids = [a.id for a in cfg.agents]
+    security.init_keys(directory, ids, hosts=args.host, prefix=cfg.transport.key_prefix or cfg.swarm,
+                       days=args.days, listen=args.listen)
+    print(f"wrote the swarm CA and {len(security.identities(ids))} identities to {directory}:")
+    print("  every machine: ca.pem and ground.pem (the ground's certificate: daemons check command signatures)")
+    print(f"  drone N: drone-N.pem, drone-N.key;  ground station: ground.*, mocap-bridge.*, router.*, router.json5")
+    print("  ca.key signs certificates only: keep it off the vehicles, offline")
+    print(f"then set security.enabled: true and tls/ endpoints in {args.config}; run the router with "
+          f"router.json5 (python -m companion.transport.router --zenoh-config router.json5, or zenohd -c)")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -469,7 +502,12 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2
-    return args.func(args)
+    from .security import SecurityError
+
+    try:
+        return args.func(args)
+    except SecurityError as exc:  # a missing, foreign or expired key file: the message names it
+        return _err(str(exc))
 
 
 if __name__ == "__main__":  # pragma: no cover

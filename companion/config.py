@@ -267,6 +267,13 @@ class SafetyConfig(Strict):
     mocap_land_after: Positive = Field(2.0, description="no pose for this long: land (s)")
     neighbour_timeout: Positive = Field(0.5, description="no state from a neighbour: drop its edge (s)")
     hold_before_land: Positive = Field(3.0, description="geofence breach: hold this long, then land (s)")
+    ground_timeout: Positive = Field(
+        3.0, description="no ground heartbeat (<prefix>/ground/health: ctl monitor, mocap-bridge, sim-harness "
+                         "swarm) for this long in the air: hold (s). Only once the daemon has heard the ground at "
+                         "least once: a bench test without a ground station is not grounded")
+    ground_land_after: Positive = Field(
+        10.0, description="the ground lost: hold this long, then land (s); the heartbeat back first: hover (the "
+                          "operator STARTs again)")
     watchdog_timeout: Positive = Field(0.2, description="loop stalled this long: safe setpoint (s)")
     clock_offset_warn: Positive = Field(0.01, description="warn when a peer's clock is off by more (s), beyond "
                                                           "the sample's own uncertainty (half its round trip)")
@@ -289,6 +296,21 @@ class TransportConfig(Strict):
     timestamping: bool = True
     key_prefix: str | None = Field(None, description="default: the swarm name")
     zenoh: dict[str, Any] = Field(default_factory=dict, description="passthrough: zenoh config key -> JSON value")
+
+
+class SecurityConfig(Strict):
+    """Mutual TLS, zenoh access control and signed commands (docs/security.md). ``companion keys init`` makes
+    the keys; every process of the swarm then needs the CA's certificate and its own key and certificate."""
+
+    enabled: bool = Field(False, description="TLS on every zenoh link (every transport endpoint must be tls/...), "
+                                             "access control on every listening session, and only commands "
+                                             "signed by the ground's key are obeyed")
+    keys: str = Field("keys", description="the directory 'companion keys init' wrote (relative to this file): "
+                                          "ca.pem, ground.pem, and this process's own <identity>.pem/.key")
+    verify_names: bool = Field(True, description="check that the router's certificate names the host connected "
+                                                 "to (keys init --host); off: any certificate of the swarm CA")
+    command_max_age: Positive = Field(2.0, description="s: a signed command older or newer than this on the "
+                                                       "daemon's clock is refused (replay; the clocks are synced)")
 
 
 class EkfOrigin(Strict):
@@ -434,6 +456,9 @@ class SimConfig(Strict):
     realistic: MultirotorParams = MultirotorParams()
     apply_safety: bool = False
     seed: int = 0
+    clock_offsets: dict[AgentId, Finite] = Field(
+        default_factory=dict, description="sim vehicles only, for fault tests: agent id -> s its daemon's clock "
+                                          "runs off true time (a badly synced drone; sim-harness faults)")
 
 
 class SwarmConfig(Strict):
@@ -447,6 +472,7 @@ class SwarmConfig(Strict):
     delays: DelayConfig
     safety: SafetyConfig = SafetyConfig()
     transport: TransportConfig = TransportConfig()
+    security: SecurityConfig = SecurityConfig()
     vehicle: VehicleConfig = VehicleConfig()
     mocap: MocapConfig = MocapConfig()
     control: ControlConfig = ControlConfig()
@@ -535,6 +561,30 @@ def _cross_check(cfg: SwarmConfig) -> list[tuple[tuple, str]]:
                      f"{sf.mocap_land_after:g} s must be longer than safety.mocap_timeout = {sf.mocap_timeout:g} s "
                      f"(no pose for mocap_timeout: hold; for mocap_land_after: land)"))
     errs += _check_bridge(cfg.mocap.bridge)
+    errs += _check_security(cfg)
+    for j in cfg.sim.clock_offsets:
+        a = next((a for a in cfg.agents if a.id == j), None)
+        if a is None:
+            errs.append((("sim", "clock_offsets"), f"agent {j} is not one of the agents {ids}"))
+        elif (a.vehicle.driver or cfg.vehicle.driver) != "sim":
+            errs.append((("sim", "clock_offsets"), f"agent {j}: a clock offset is for sim vehicles only "
+                                                   f"(a real drone's clock is chrony's)"))
+    return errs
+
+
+def _check_security(cfg: SwarmConfig) -> list[tuple[tuple, str]]:
+    if not cfg.security.enabled:
+        return []
+    errs = []
+    tc = cfg.transport
+    for key in ("connect", "listen"):
+        for m, ep in enumerate(getattr(tc, key)):
+            if not str(ep).startswith("tls/"):
+                errs.append((("transport", key, m), f"{ep!r}: security.enabled needs tls/ endpoints (e.g. "
+                                                     f"{'tls/' + str(ep).split('/', 1)[-1]})"))
+    if tc.mode == "peer" and not tc.listen:
+        errs.append((("transport", "listen"), "security.enabled in peer mode needs explicit tls/ listen endpoints "
+                                              "(zenoh's default listener is plain tcp); or use mode: client"))
     return errs
 
 
@@ -704,7 +754,12 @@ def load_config(path: str | Path) -> SwarmConfig:
         raise ConfigError([f"{path}: no such file"]) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError([f"{path}: cannot read: {exc}"]) from None
-    return parse_config_text(text, name)
+    cfg = parse_config_text(text, name)
+    keys = Path(cfg.security.keys)
+    if not keys.is_absolute():  # relative to the config file, wherever the process runs
+        cfg = cfg.model_copy(update={"security": cfg.security.model_copy(
+            update={"keys": str((path.parent / keys).resolve())})})
+    return cfg
 
 
 def parse_config_text(text: str, source: str = "<config>") -> SwarmConfig:

@@ -10,7 +10,10 @@ START, so that every daemon uses the same), and it refuses to start when the
 straight-line paths from where the agents hover to their slots come closer
 than ``safety.min_separation`` (unless ``--force``). ``status`` prints one
 table of what the agents publish; ``monitor`` keeps it live (modes, delays
-per edge, Df).
+per edge, Df) and publishes the ground heartbeat meanwhile (companion.ground:
+once the daemons have heard it, closing the monitor in the air holds, then
+lands the swarm, unless another ground process such as the mocap bridge
+still sends it).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import keys, wire
+from . import keys, security, wire
 from .config import SwarmConfig
 from .core.assignment import Clearance, assign_slots, entry_clearance, path_clearance
 from .core.formation import RigidEntry, entry, entry_from_hover, sample, started_formation
@@ -50,13 +53,10 @@ def mode_label(mode: int, markup: bool = False) -> str:
     return f"[bold red]{label}[/bold red]" if markup and m in FAILSAFE_MODES else label
 
 
-def _transport(cfg: SwarmConfig, connect: list[str] | None):
-    from .transport.zenoh_transport import ZenohTransport
+def _transport(cfg: SwarmConfig, connect: list[str] | None, identity: str = security.GROUND):
+    from .transport.zenoh_transport import for_swarm
 
-    tc = cfg.transport
-    if connect:
-        tc = tc.model_copy(update={"connect": connect, "listen": []})
-    return ZenohTransport(tc)
+    return for_swarm(cfg, identity, connect)
 
 
 @dataclass(frozen=True)
@@ -134,12 +134,15 @@ async def send(cfg: SwarmConfig, command: wire.Command, *, target: int = 0, epoc
     tr = _transport(cfg, connect)
     prefix = cfg.transport.key_prefix or cfg.swarm
     seq = wire.SeqCounter()
+    signer = (security.CommandSigner(security.load_identity(cfg.security.keys, security.GROUND), prefix)
+              if cfg.security.enabled else None)
     async with tr:
         await asyncio.sleep(0.5)  # let the session find its peers before publishing
         msg = wire.Cmd(sender=GROUND, seq=seq.next(wire.Kind.CMD), send_time=time.time(), command=command,
                        target=target, epoch=epoch, arg=arg, payload=payload)
+        data = msg.encode() if signer is None else signer.sign(msg.encode())
         for _ in range(repeat):
-            tr.publish(keys.cmd(prefix), msg.encode())
+            tr.publish(keys.cmd(prefix), data)
             await asyncio.sleep(0.05)
         await asyncio.sleep(0.2)
     return msg
@@ -171,7 +174,7 @@ class SwarmView:
             self.health[msg.sender] = (msg, recv)
 
     def on_cmd(self, key, payload, recv):
-        msg, _ = wire.safe_decode(wire.Kind.CMD, payload, now=recv)
+        msg, _ = wire.safe_decode(wire.Kind.CMD, security.strip_signature(payload), now=recv)
         if msg is not None and msg.command == wire.Command.START and msg.epoch is not None:
             self.k0 = math.floor(msg.epoch / self.cfg.T + 1e-9)
             slots = msg.assignment
@@ -226,11 +229,17 @@ class SwarmView:
         return t
 
 
-async def watch(cfg: SwarmConfig, seconds: float | None, connect=None, live: bool = False) -> SwarmView:
+async def watch(cfg: SwarmConfig, seconds: float | None, connect=None, live: bool = False,
+                heartbeat: bool | None = None) -> SwarmView:
+    """Listen for ``seconds`` (None: until interrupted); ``live``: a live table (``ctl monitor``).
+    ``heartbeat`` (default: with ``live``) publishes the ground heartbeat meanwhile (companion.ground); the
+    one-shot listens of ``status`` and ``start`` do not, or the daemons would miss it once they exit."""
+    from .ground import heartbeat as ground_heartbeat
+
     view = SwarmView(cfg)
     prefix = cfg.transport.key_prefix or cfg.swarm
     tr = _transport(cfg, connect)
-    async with tr:
+    async with tr, ground_heartbeat(tr, prefix, enabled=live if heartbeat is None else heartbeat):
         tr.subscribe(keys.all_states(prefix), view.on_state)
         tr.subscribe(keys.all_health(prefix), view.on_health)
         tr.subscribe(keys.cmd(prefix), view.on_cmd)
@@ -251,6 +260,15 @@ def _start_plan(args, cfg: SwarmConfig, connect) -> EntryPlan | None | int:
     """Listen to the agents and plan the way in; an exit status when the start is refused."""
     force = getattr(args, "force", False)
     view = asyncio.run(watch(cfg, args.wait, connect))
+    unsynced = sorted(j for j, (h, _) in view.health.items() if h.flags & wire.HealthFlag.CLOCK_UNSYNCED)
+    if unsynced:
+        msg = (f"agent(s) {', '.join(map(str, unsynced))} report CLOCK_UNSYNCED: their clock is off the swarm's by "
+               f"more than safety.clock_offset_max = {cfg.safety.clock_offset_max:g} s, so they would refuse the "
+               f"START and the others would fly around them; fix their time sync (chrony) first")
+        if not force:
+            print(f"companion: start refused: {msg} (--force starts anyway)", file=sys.stderr)
+            return 1
+        print(f"companion: warning: {msg}; starting anyway (--force)", file=sys.stderr)
     try:
         plan = plan_entry(cfg, {j: s.position for j, (s, _) in view.states.items()}, args.target)
     except ValueError as exc:

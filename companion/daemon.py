@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import keys, wire
+from . import keys, security, wire
 from . import statemachine as S
 from .clock import SwarmClock, Ticker
 from .config import SwarmConfig
@@ -45,8 +45,9 @@ from .core.formation import Formation, FormationSequence, sample, started_format
 from .core.protocol import agent_input
 from .core.reference import anchor, reference_step, tracking_setpoint
 from .estimator import VelocityEstimator
-from .logsetup import Throttle
+from .logsetup import DropLog
 from .neighbours import NeighbourTable
+from .ratelimit import for_period as input_rate_limiter
 from .safety import Geofence, MocapStatus, MocapWatch, SeparationMonitor, clamp_setpoint
 from .safety import Watchdog as StallTimer
 from .scenario import build, build_formation
@@ -59,7 +60,13 @@ HOLD_I_MAX = 0.3  # m/s: the most the hover's integral term (and its velocity-bi
 HOLD_BIAS_TAU = 0.1  # s: low-pass of the autopilot's velocity-estimate bias the hover corrects
 GROUND_ID = 0  # the ground station's sender id
 GROUND_Z_MAX = 1.5  # m: a ground level measured beyond this before take-off is not trusted
-THROTTLE_S = 5.0  # s: at most one log line per kind of bad network input in this time
+_REFUSED = {  # security.CommandVerifier's reasons, for the log
+    "unsigned": "not signed",
+    "bad_signature": "the signature is not the ground's",
+    "replayed": "an old command replayed (its counter is not above the last obeyed)",
+    "stale": "its signature time is too far from this agent's clock",
+}
+DROP_LOG_S = 1.0  # s: dropped input is logged once per reason, then summed up once per kind, in this time
 TAKEOVER_SETTLE = 2.0  # s after a mode command before a different autopilot mode counts as a takeover
 
 
@@ -148,8 +155,14 @@ class Daemon:
         # delays.inject: tau_ij of the config on top of the link's own delay (the paper's experiment 2)
         self.inject = ({j: int(self.sc.tau[self.i, j - 1]) for j in range(1, cfg.n + 1) if j != agent_id}
                        if cfg.delays.inject else None)
+        # a STATE further from the sender's last than it can fly (1.5 x the fastest commanded + 0.2 m) is dropped
         self.neighbours = NeighbourTable(agent_id, cfg.T, cfg.delays.tau_max, cfg.safety.neighbour_timeout,
-                                         inject=self.inject)
+                                         inject=self.inject,
+                                         max_speed=math.hypot(cfg.safety.max_velocity,
+                                                              cfg.safety.max_vertical_velocity))
+        # per sender (STATE) / claimed ground or not (CMD): 3/T samples a second, a burst of 0.5 s, before decoding
+        self._input_limit = input_rate_limiter(cfg.T)
+        self._drop_log = DropLog(DROP_LOG_S)  # log lines about dropped network input; self.drops counts each
         self.sm = S.FlightStateMachine.from_config(cfg.safety, hover_offboard=cfg.vehicle.hover == "offboard")
         sf = cfg.safety
         self.geofence = Geofence(sf.geofence.min, sf.geofence.max)
@@ -181,8 +194,10 @@ class Daemon:
         self._signals = 0
         self._lost: set[int] = set()  # in-neighbours whose edge went stale
         self._network_down = False  # every peer silent past the neighbour timeout
+        self._ground_heard: float | None = None  # receive time of the last ground heartbeat (None: never)
+        self._ground_down = False  # the ground heartbeat, heard before, silent past safety.ground_timeout
         self._clock_unsynced = False  # a peer clock offset beyond safety.clock_offset_warn, at the last HEALTH
-        self._throttle = Throttle(THROTTLE_S)  # log lines about network input
+        self._verifier: security.CommandVerifier | None = None  # security.enabled: checks the ground's signatures
         self._missed_reported = 0  # missed deadlines at the last HEALTH
         self._h_cache: dict[int, tuple] = {}
         self._takeover_ticks = 0
@@ -201,9 +216,11 @@ class Daemon:
     async def _open(self) -> None:
         cfg = self.cfg
         if self.transport is None:
-            from .transport.zenoh_transport import ZenohTransport
+            from .transport.zenoh_transport import for_swarm
 
-            self.transport = ZenohTransport(cfg.transport)
+            self.transport = for_swarm(cfg, security.drone(self.id), clock=self.now)
+        if cfg.security.enabled and self._verifier is None:  # only the ground's signed commands are obeyed
+            self._verifier = security.CommandVerifier(cfg.security.keys, self.prefix, cfg.security.command_max_age)
         agent = cfg.agents[self._agent_index()]
         if self.vehicle is None and (agent.vehicle.driver or cfg.vehicle.driver) == "mavsdk":
             from .vehicle.mavsdk_driver import MavsdkVehicle
@@ -239,6 +256,7 @@ class Daemon:
         await self.transport.start()
         self.transport.subscribe(keys.all_states(self.prefix), self._on_state, latest=True)
         self.transport.subscribe(keys.cmd(self.prefix), self._on_cmd)
+        self.transport.subscribe(keys.ground(self.prefix), self._on_ground)
         await self.mocap.start()
         await self.vehicle.connect(cfg.vehicle.connect_timeout)
         from .timesync import ClockSync
@@ -275,6 +293,7 @@ class Daemon:
         return next(m for m, a in enumerate(self.cfg.agents) if a.id == self.id)
 
     async def _close(self) -> None:
+        self._drop_log.flush(log, self.now(), force=True)
         if self.watchdog is not None:
             self.watchdog.stop()
         for t in list(self._tasks):
@@ -291,30 +310,77 @@ class Daemon:
     # ----------------------------------------------------------- network in
     def _on_state(self, key: str, payload: bytes, recv_time: float) -> None:
         sender = keys.agent_id(key)
-        msg, reason = wire.safe_decode(wire.Kind.STATE, payload, expected_id=sender, now=recv_time,
-                                       drops=self.drops)
+        # one bucket per agent of the swarm, one for every other key: a flood is cut before it costs a decode
+        if not self._input_limit.allow(("state", sender if sender is not None and 1 <= sender <= self.cfg.n
+                                        else None), recv_time):
+            self._state_dropped("rate_limited", recv_time, f"from {key}")
+            return
+        msg, reason, detail = wire.safe_decode_detail(wire.Kind.STATE, payload, expected_id=sender, now=recv_time,
+                                                      drops=self.drops)
         if msg is None:
+            self._drop_log.drop(log, "STATE", reason, recv_time, "STATE dropped: %s (%s)", detail, key)
             return
         if not 1 <= msg.sender <= self.cfg.n:
-            self.drops.record("unknown_agent")
+            self._state_dropped("unknown_agent", recv_time, f"agent {msg.sender}")
             return
+        link = self.neighbours.links.get(msg.sender)
+        switches = 0 if link is None else link.track_switches
         why = self.neighbours.accept(msg, recv_time, self.clock.k_of(recv_time))
+        if why is None and self.neighbours.links[msg.sender].track_switches > switches:
+            self._event("neighbour_new_track", f"agent {msg.sender}: {self.neighbours.recover_after} consistent "
+                                               "states in a row implausible against its last: they are its track now")
         if why is not None:
             if why != "own":
-                self.drops.record(why)
+                detail = f"agent {msg.sender}, k={msg.k}"
+                jump = self.neighbours.links[msg.sender].last_jump if why == "implausible_jump" else None
+                if jump is not None:
+                    detail += f": {jump[0]:.2f} m from its last state in {jump[1]:.3f} s (at most {jump[2]:.2f} m)"
+                self._state_dropped(why, recv_time, detail)
             return
         self._arrived.set()
 
+    def _state_dropped(self, reason: str, now: float, detail: str) -> None:
+        self.drops.record(reason)
+        self._drop_log.drop(log, "STATE", reason, now, "STATE dropped: %s: %s", reason, detail)
+
+    def _on_ground(self, key: str, payload: bytes, recv_time: float) -> None:
+        """The ground heartbeat (HEALTH from sender 0, docs/keys.md): only its arrival time matters."""
+        if not self._input_limit.allow(("ground",), recv_time):  # a flood of them costs no decode
+            self.drops.record("rate_limited")
+            return
+        msg, _ = wire.safe_decode(wire.Kind.HEALTH, payload, expected_id=GROUND_ID, now=recv_time, drops=self.drops)
+        if msg is not None:
+            self._ground_heard = recv_time
+
     def _on_cmd(self, key: str, payload: bytes, recv_time: float) -> None:
+        # before the signature check and the decode: one bucket for what claims to be the ground, one for the rest
+        # (only someone who could forge any command can use up the ground's)
+        ground = (len(payload) >= wire.HEADER.size and payload[:2] == wire.MAGIC
+                  and int.from_bytes(payload[4:6], "little") == GROUND_ID)
+        if not self._input_limit.allow(("cmd", ground), recv_time):
+            self.drops.record("rate_limited")
+            self._drop_log.drop(log, "CMD", "rate_limited", recv_time, "command dropped: rate_limited: more than "
+                                "%.0f a second%s", self._input_limit.rate, " claiming the ground" if ground else "")
+            return
+        if self._verifier is not None:
+            body, why = self._verifier.verify(payload, recv_time)
+            if body is None:
+                if why != "repeat":  # the ground sends each command a few times: the repeats are not news
+                    self.drops.record(f"cmd_{why}")
+                    self._drop_log.drop(log, "CMD", f"cmd_{why}", recv_time, "command refused: %s (only commands "
+                                        "signed by the ground's key, newer than the last, within %.1f s are obeyed)",
+                                        _REFUSED[why], self.cfg.security.command_max_age)
+                return
+            payload = body
         # say what was wrong, e.g. a START whose assign= is not a permutation
         msg, reason, detail = wire.safe_decode_detail(wire.Kind.CMD, payload, now=recv_time, drops=self.drops)
-        if msg is None:  # a flood of them costs one line per reason every THROTTLE_S, the counters keep each
-            self._throttle.log(log, logging.WARNING, f"cmd:{reason}", "command dropped: %s", detail)
+        if msg is None:  # a flood of them costs a line per reason and a summary per DROP_LOG_S; the counters keep each
+            self._drop_log.drop(log, "CMD", reason, recv_time, "command dropped: %s", detail)
             return
         if msg.sender != GROUND_ID:
             self.drops.record("cmd_not_from_ground")
-            self._throttle.log(log, logging.WARNING, "cmd:not_from_ground",
-                               "command from sender %d ignored: only the ground station (id 0) commands", msg.sender)
+            self._drop_log.drop(log, "CMD", "cmd_not_from_ground", recv_time,
+                                "command from sender %d ignored: only the ground station (id 0) commands", msg.sender)
             return
         if not msg.addressed_to(self.id):
             return
@@ -566,6 +632,7 @@ class Daemon:
             self.estimator.update(pose.meas_time, pose.position)
         self._checks(now, pose if fresh else None, vs)
         self._check_network(now)
+        self._check_ground(now)
         if fresh:
             p3 = pose.position
             if self.cfg.mocap.velocity_source == "vehicle" or pose.velocity is not None:
@@ -585,6 +652,7 @@ class Daemon:
             if self.gather > 0:
                 await self._gather(k, t_tick)
             setpoint, tick_info = self._formation_setpoint(k, p3, v3, now, vs.velocity)
+            self.hold_point = None  # a HOVER after the formation (CmdHold, PeerHold) holds where it left it
         elif out in (S.Output.STREAM_FORMATION, S.Output.STREAM_HOLD) and fresh:
             setpoint = self._hold_setpoint(p3, latch=vs.mode == AutopilotMode.OFFBOARD, v3=v3,
                                            v_vehicle=vs.velocity)
@@ -601,6 +669,7 @@ class Daemon:
             out_t = self.now()
             self.stats.latency.append(out_t - pose.recv_time)
             tick_info["setpoint"] = {"v": v_sp, "a": a_sp, "clamped": clamped}
+        self._check_peers(k, now)  # after this tick's setpoint, so that its edges have logged a lost neighbour
         if self.watchdog is not None:
             self.watchdog.kick(streaming=setpoint is not None)
         self.stats.ticks += 1
@@ -688,11 +757,12 @@ class Daemon:
             a_sp[:d] = u
         if d == 2:
             v_sp[2] = HEIGHT_P * (self.ground_z + self.altitude - p3[2])
-        positions = {j: q[:d] for j, q in self.neighbours.positions(now).items()}
+        # axes = 2: a peer on the ground counts at ground level, so that flying over a landed one is no violation
+        own, positions = self.neighbours.obstacles(now, p3, d, float(p3[2]) - self.ground_z)
         for j, q in positions.items():  # a pair counts once it has been apart (simulated PX4s may share a spawn point)
-            if np.linalg.norm(q - p3[:d]) > self.cfg.safety.min_separation:
+            if np.linalg.norm(q - own) > self.cfg.safety.min_separation:
                 self._sep_armed.add(j)
-        close = [(j, dist) for j, dist in self.separation.check(p3[:d], positions) if j in self._sep_armed]
+        close = [(j, dist) for j, dist in self.separation.check(own, positions) if j in self._sep_armed]
         if close:
             self._post(S.SeparationViolation(), ", ".join(f"agent {j} at {dist:.2f} m" for j, dist in close))
         info = {"h": {"p": hp[self.slot], "v": hv[self.slot], "a": ha[self.slot]}, "slot": self.slot + 1,
@@ -718,7 +788,9 @@ class Daemon:
             self._hold_integral = np.clip(self._hold_integral + self.T * err, -HOLD_I_MAX / vc.hold_ki,
                                           HOLD_I_MAX / vc.hold_ki)
         v_sp = vc.hold_kp * err + vc.hold_ki * self._hold_integral
-        return v_sp + self._velocity_bias(v3, v_vehicle), np.zeros(3)
+        # velocity only: a hold has no feed-forward. A zero one would claim the velocity stays as it is, which
+        # a vehicle that follows the feed-forward (the ideal sim plant) takes literally after a formation
+        return v_sp + self._velocity_bias(v3, v_vehicle), None
 
     def _velocity_bias(self, v3, v_vehicle) -> np.ndarray:
         """The autopilot tracks v_sp against its own velocity estimate; what that gets wrong for seconds at a
@@ -774,6 +846,40 @@ class Daemon:
             self._network_down = False
             log.info("peers heard again")
             self._fire(S.NetworkRecovered(), "peers heard again")
+
+    def _check_ground(self, now: float) -> None:
+        """GroundLost when the ground heartbeat, heard at least once, has been silent for safety.ground_timeout
+        (a daemon that never heard the ground, e.g. on a bench, never misses it); GroundRecovered when it is
+        heard again. On the ground the state machine only notes it (and refuses a take-off)."""
+        if self._ground_heard is None:
+            return
+        silent = now - self._ground_heard > self.cfg.safety.ground_timeout
+        if silent and not self._ground_down:
+            self._ground_down = True
+            log.warning("no ground heartbeat for %.1f s (ctl monitor, mocap-bridge): the ground station is lost; "
+                        "in the air: hold, land after %.0f s", self.cfg.safety.ground_timeout,
+                        self.cfg.safety.ground_land_after)
+            self._fire(S.GroundLost("no ground heartbeat"), "no ground heartbeat")
+        elif not silent and self._ground_down:
+            self._ground_down = False
+            log.info("ground heartbeat back")
+            self._fire(S.GroundRecovered(), "ground heartbeat back")
+
+    def _check_peers(self, k: int, now: float) -> None:
+        """PeerHold while the formation is under way and any agent (not only a graph neighbour: a collision is
+        with anyone) is in the air out of formation, or went silent after it was last heard in the air: the
+        moving shape would carry this agent into it (issue 8). Not before the epoch (until then the formation
+        holds still), nor within a neighbour timeout of the START (the peers' FORMATION state is on its way),
+        nor with the network down (NetworkLost holds and lands)."""
+        if (self.sm.phase != S.Phase.FORMATION or self.k0 is None or k < self.k0 or self._network_down
+                or now - self.sm.since < self.cfg.safety.neighbour_timeout):
+            return
+        held = self.neighbours.out_of_formation(now)
+        if held:
+            j, why = next(iter(held.items()))
+            detail = ", ".join(f"agent {m}: {w}" for m, w in held.items())
+            log.warning("out of formation in the air: %s; hovering here until the ground starts again", detail)
+            self._fire(S.PeerHold(j, why), detail)
 
     def _note_lost(self, edges) -> None:
         """Log once when an in-neighbour's edge goes stale (heard before, silent past the timeout) and when it
@@ -853,6 +959,10 @@ class Daemon:
                 pass
         try:
             await self._open()
+        except security.SecurityError as exc:  # a missing or foreign key: restarting cannot help
+            log.error("start-up failed: %s", exc)
+            await self._close()
+            return 2
         except Exception as exc:
             log.error("start-up failed: %s", exc)
             await self._close()
@@ -885,6 +995,7 @@ class Daemon:
                 except Exception as exc:  # never crash in the air: log, land
                     log.exception("tick %d failed", k)
                     self._fire(S.Error(str(exc)), "tick failed")
+                self._drop_log.flush(log, self.now())  # the summary of a flood that has stopped
                 if self.notifier is not None and self.now() - self._last_ping >= self._ping_period:
                     self._last_ping = self.now()
                     self.notifier.watchdog()
@@ -920,6 +1031,10 @@ def run_daemon(cfg: SwarmConfig, agent_id: int, **kwargs) -> int:
         recorder = FlightRecorder(path, agent_id=agent_id, swarm=cfg.swarm, T=cfg.T, axes=cfg.axes, metadata={},
                                   config_text=config_text)
     forced = kwargs.pop("forced", None) or []
+    offset = cfg.sim.clock_offsets.get(agent_id)  # sim vehicles only (config check): a badly synced drone
+    if offset is not None and "clock" not in kwargs:
+        log.warning("sim.clock_offsets: this daemon's clock runs %+.3f s off true time", offset)
+        kwargs["clock"] = lambda: time.time() + offset
     daemon = Daemon(cfg, agent_id, recorder=recorder, notifier=SdNotifier(), **kwargs)
     for reason in forced:  # --force: flying a config that 'companion check' fails; say so as loudly as we can
         log.error("--force: flying a config that fails the start-up check: %s", reason)

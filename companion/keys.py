@@ -5,6 +5,8 @@
     <prefix>/agent/<id>/time     queryable: TIMESYNC request -> response (clock offsets)
     <prefix>/mocap/<id>          MOCAP poses of rigid body / agent <id> (ground station or mocap bridge)
     <prefix>/cmd                 CMD from the ground station (target 0 = every agent)
+    <prefix>/ground/health       the ground heartbeat: HEALTH with sender 0, 1 Hz, from every long-running
+                                 ground process (ctl monitor, mocap-bridge, sim-harness swarm)
     <prefix>/sim/<id>/fault      simulator only: a fault to inject (mocap_off, pilot_takeover, ...)
 
 <prefix> is ``transport.key_prefix`` or else the swarm name.
@@ -35,6 +37,11 @@ def mocap(prefix: str, agent: int) -> str:
 
 def cmd(prefix: str) -> str:
     return f"{prefix}/cmd"
+
+
+def ground(prefix: str) -> str:
+    """The ground heartbeat's key (HEALTH, sender 0): the daemons hold, then land, when it goes silent."""
+    return f"{prefix}/ground/health"
 
 
 def sim_fault(prefix: str, agent: int) -> str:

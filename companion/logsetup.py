@@ -26,7 +26,7 @@ from collections.abc import Mapping
 from datetime import UTC, datetime
 from typing import TextIO
 
-__all__ = ["JournalFormatter", "PlainFormatter", "Throttle", "setup_logging", "syslog_priority"]
+__all__ = ["DropLog", "JournalFormatter", "PlainFormatter", "Throttle", "setup_logging", "syslog_priority"]
 
 _HANDLER_MARK = "_companion_logsetup"
 
@@ -167,3 +167,56 @@ class Throttle:
         logger.log(level, msg, *args)
         self._state[key] = (now, 0)
         return True
+
+
+class DropLog:
+    """Log lines about dropped network input: per reason, at most one line of its own per ``period`` s, and
+    the rest summed into one summary line per kind and period, e.g.
+    ``dropped 412 STATE samples in the last 1.0 s: implausible_jump 400, rate_limited 12``.
+
+    The first drop of a reason after a quiet period is logged at once with its detail (what was wrong with a
+    one-off bad command is seen at once); the ones after it, until ``period`` has passed, are counted and
+    summed up when it has (by the next drop of that kind or by :meth:`flush`, which the owner calls now and
+    then). Pure: the caller passes the time. It only logs; the drop counters are the caller's."""
+
+    def __init__(self, period: float = 1.0, level: int = logging.WARNING) -> None:
+        self.period = float(period)
+        self.level = level
+        self._last: dict[tuple[str, str], float] = {}  # (kind, reason) -> time of its last line
+        self._pending: dict[str, dict[str, int]] = {}  # kind -> reason -> drops not logged yet
+        self._since: dict[str, float] = {}  # kind -> start of the window the pending drops are in
+
+    def drop(self, logger: logging.Logger, kind: str, reason: str, now: float, msg: str, *args) -> bool:
+        """One drop of a ``kind`` sample (e.g. ``"STATE"``) for ``reason``; logs ``msg % args`` when the
+        reason had no line within ``period``, else counts it. True when it logged a line of its own."""
+        pending = self._pending.setdefault(kind, {})
+        last = self._last.get((kind, reason), -math.inf)
+        if reason not in pending and now - last >= self.period:
+            logger.log(self.level, msg, *args)
+            self._last[(kind, reason)] = now
+            return True
+        if not pending:
+            self._since[kind] = last
+        pending[reason] = pending.get(reason, 0) + 1
+        self._flush_kind(logger, kind, now, force=False)
+        return False
+
+    def flush(self, logger: logging.Logger, now: float, force: bool = False) -> None:
+        """Log the summary of every kind whose window is ``period`` old (all of them with ``force``)."""
+        for kind in list(self._pending):
+            self._flush_kind(logger, kind, now, force)
+
+    def _flush_kind(self, logger: logging.Logger, kind: str, now: float, force: bool) -> None:
+        pending = self._pending.get(kind)
+        if not pending:
+            return
+        since = self._since.get(kind, now)
+        if not force and now - since < self.period:
+            return
+        total = sum(pending.values())
+        parts = ", ".join(f"{r} {n}" for r, n in sorted(pending.items(), key=lambda kv: (-kv[1], kv[0])))
+        logger.log(self.level, "dropped %d %s sample%s in the last %.1f s: %s", total, kind,
+                   "" if total == 1 else "s", max(now - since, 0.0), parts)
+        for r in pending:
+            self._last[(kind, r)] = now
+        self._pending[kind] = {}

@@ -63,6 +63,7 @@ STANDDOWN; AIRBORNE = FLYING + STANDDOWN; ALL. The table is the output of
     TAKEOFF                        ReachedAltitude                               -> HOVER         -
     HOVER                          CmdStart                       [start_ok]     -> FORMATION     START_OFFBOARD
     FORMATION                      CmdHold                                       -> HOVER         -
+    FORMATION                      PeerHold                                      -> HOVER         -
     CONTROLLED                     CmdLand                                       -> LANDING       AUTOPILOT_LAND
     WINDING_DOWN                   Landed                                        -> LANDED        -
     LANDED                         Disarmed                                      -> CONNECTED     -
@@ -97,6 +98,12 @@ STANDDOWN; AIRBORNE = FLYING + STANDDOWN; ALL. The table is the output of
     WINDING_DOWN                   NetworkLost                                   -> (stay)        -
     HOLD                           NetworkRecovered               [network_only] -> HOVER         -
     HOLD                           NetworkRecovered               [network_hold] -> (stay)        -
+    TAKEOFF                        GroundLost                                    -> HOLD          -
+    HOVER,FORMATION                GroundLost                                    -> HOLD          AUTOPILOT_HOLD
+    HOLD                           GroundLost                                    -> (stay)        -
+    WINDING_DOWN                   GroundLost                                    -> (stay)        -
+    HOLD                           GroundRecovered                [ground_only]  -> HOVER         -
+    HOLD                           GroundRecovered                [ground_hold]  -> (stay)        -
     HOLD                           HoldTimeout                                   -> FAILSAFE_LAND AUTOPILOT_LAND
     FLYING                         PilotTakeover                                 -> STANDDOWN     STOP_OFFBOARD
     STANDDOWN                      PilotTakeover                                 -> (stay)        -
@@ -117,8 +124,8 @@ Guards:
 * ``hover_offboard``: the machine was made with ``hover_offboard`` (config
   ``vehicle.hover: offboard``): the daemon hovers the vehicle in OFFBOARD on
   its own mocap-fed hold setpoints, instead of leaving it in PX4's Hold.
-* ``takeoff_ok``: the altitude is finite and > 0; the link and mocap are not
-  known to be lost; no Shutdown has been received.
+* ``takeoff_ok``: the altitude is finite and > 0; the link, mocap and the
+  ground are not known to be lost; no Shutdown has been received.
 * ``start_ok``: the epoch is finite; mocap is not known to be lost; no
   Shutdown has been received.
 * ``mocap_only``: MocapLost is the hold's only remaining cause.
@@ -126,6 +133,8 @@ Guards:
   HOLD for the others.
 * ``network_only``: NetworkLost is the hold's only remaining cause.
 * ``network_hold``: NetworkLost is one cause among others.
+* ``ground_only``: GroundLost is the hold's only remaining cause.
+* ``ground_hold``: GroundLost is one cause among others.
 * ``link_lost``: the link was lost.
 * ``pilot_flying``: the link was lost, and the recovery event reports
   ``mode=MANUAL``.
@@ -144,8 +153,9 @@ Design choices
   START again. HoldTimeout lands whatever the cause. Given
   ``hold_before_land``, :meth:`FlightStateMachine.tick` raises HoldTimeout
   itself. Its clock starts at the first cause other than MocapLost
-  (geofence, separation, loop stall, network). A mocap-only hold escalates
-  through MocapLostLong instead.
+  (geofence, separation, loop stall, network). GroundLost has its own delay,
+  ``ground_land_after``; the earliest deadline of the causes wins. A
+  mocap-only hold escalates through MocapLostLong instead.
 * **A network that goes silent holds, then lands.** NetworkLost means no
   peer at all was heard within the neighbour timeout: the router or the
   network is down, the neighbours' terms are gone and the ground cannot
@@ -153,6 +163,28 @@ Design choices
   NetworkRecovered comes first (back to HOVER; the ground must START
   again). One lost agent leaves the others heard, so it never cascades into
   this.
+* **A silent ground holds, then lands.** GroundLost means the ground
+  heartbeat (``<prefix>/ground/health``), heard at least once, has been
+  silent for ``ground_timeout``: nobody can command the swarm any more. The
+  daemon raises it only after it has heard the ground once, so a bench test
+  without a ground station is never grounded. From every NOMINAL phase it
+  holds (TAKEOFF without a hold command, as for the other holds): a hover
+  that nobody can land would go on until the battery fails. HoldTimeout
+  lands ``ground_land_after`` later, unless GroundRecovered comes first
+  (back to HOVER, never to FORMATION: the operator STARTs again). While the
+  ground is known to be lost, CmdTakeoff is refused.
+* **A peer out of formation stops the formation** (issue 8). PeerHold means
+  that some agent (any agent, not only a graph neighbour: a collision is with
+  anyone) is in the air but not in FORMATION, or went silent after it was
+  last heard in the air. It holds, hovers, lands or is flown by a pilot, and
+  the moving shape would carry the others into it. FORMATION goes to HOVER
+  in place, with no action (the hold setpoints are streamed in OFFBOARD, as
+  after CmdHold), and waits there for the ground. HOVER has no timer and no
+  row for PeerHold, so a peer's fault never lands anyone else: the swarm
+  hovers, it does not cascade. The held agent's own phase follows its own
+  table. A peer that is held only briefly (a 1 s stall) is no reason to
+  resume: the swarm stays in HOVER until the ground sends START again. A
+  peer on the ground (IDLE, LANDED, KILLED) is in nobody's way.
 * **Link lost in the air** goes to FAILSAFE_LAND with ``STOP_OFFBOARD``, and
   ``output`` is ``STOP`` for as long as the link is down. Nothing the daemon
   sends can arrive, so PX4's own failsafes (offboard loss, datalink loss)
@@ -219,6 +251,8 @@ __all__ = [
     "GROUND",
     "GUARDS",
     "GeofenceBreach",
+    "GroundLost",
+    "GroundRecovered",
     "HoldTimeout",
     "Landed",
     "LinkLost",
@@ -233,6 +267,7 @@ __all__ = [
     "NetworkRecovered",
     "OffboardRefused",
     "Output",
+    "PeerHold",
     "Phase",
     "PilotTakeover",
     "ReachedAltitude",
@@ -529,24 +564,47 @@ class NetworkRecovered(Event):
     pass
 
 
+@dataclass(frozen=True)
+class GroundLost(Event):
+    """The ground heartbeat, heard before, silent for ``safety.ground_timeout``: nobody can command us."""
+
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class GroundRecovered(Event):
+    pass
+
+
+@dataclass(frozen=True)
+class PeerHold(Event):
+    """Another agent is in the air but out of formation (it reports HOLD, HOVER, a landing, ...), or fell
+    silent after it was last heard in the air: it stands in the way of the moving formation."""
+
+    agent: int = 0
+    detail: str = ""  # its mode, or how long it has been silent
+
+
 ALL_EVENTS: Final[tuple[type[Event], ...]] = (
     VehicleConnected, VehicleLost, Armed, Disarmed, CmdTakeoff, ReachedAltitude, CmdStart, CmdLand,
     CmdKill, CmdHold, Landed, MocapLost, MocapRecovered, MocapLostLong, GeofenceBreach, HoldTimeout,
     PilotTakeover, LinkLost, LinkRecovered, LoopStalled, Shutdown, Error, OffboardRefused,
-    SeparationViolation, NetworkLost, NetworkRecovered,
+    SeparationViolation, NetworkLost, NetworkRecovered, PeerHold,
+    GroundLost, GroundRecovered,
 )
 
 #: Honoured (never ignored) in every airborne phase.
 FAILSAFE_EVENTS: Final[tuple[type[Event], ...]] = (
     MocapLost, MocapLostLong, GeofenceBreach, SeparationViolation, PilotTakeover, LinkLost, VehicleLost,
-    LoopStalled, Error, Shutdown, CmdKill, NetworkLost,
+    LoopStalled, Error, Shutdown, CmdKill, NetworkLost, GroundLost,
 )
 
 #: The hold cause each recovery event clears.
-_RECOVERED_CAUSE: Final = {MocapRecovered: "MocapLost", NetworkRecovered: "NetworkLost"}
+_RECOVERED_CAUSE: Final = {MocapRecovered: "MocapLost", NetworkRecovered: "NetworkLost",
+                           GroundRecovered: "GroundLost"}
 
 #: Events that put the vehicle into HOLD; their class name is recorded as a hold cause.
-_HOLD_CAUSES: Final = (MocapLost, GeofenceBreach, SeparationViolation, LoopStalled, NetworkLost)
+_HOLD_CAUSES: Final = (MocapLost, GeofenceBreach, SeparationViolation, LoopStalled, NetworkLost, GroundLost)
 
 
 # --------------------------------------------------------------------------
@@ -586,6 +644,8 @@ TABLE: Final[tuple[Rule, ...]] = (
     _rule(P.TAKEOFF, ReachedAltitude, P.HOVER),
     _rule(P.HOVER, CmdStart, P.FORMATION, A.START_OFFBOARD, guard="start_ok"),
     _rule(P.FORMATION, CmdHold, P.HOVER),
+    # another agent in the air out of formation: the moving shape would carry us into it (issue 8)
+    _rule(P.FORMATION, PeerHold, P.HOVER),
     _rule(CONTROLLED, CmdLand, P.LANDING, A.AUTOPILOT_LAND),
     _rule(WINDING_DOWN, Landed, P.LANDED),
     _rule(P.LANDED, Disarmed, P.CONNECTED),
@@ -615,6 +675,13 @@ TABLE: Final[tuple[Rule, ...]] = (
     _rule(WINDING_DOWN, NetworkLost, None),
     _rule(P.HOLD, NetworkRecovered, P.HOVER, guard="network_only"),
     _rule(P.HOLD, NetworkRecovered, None, guard="network_hold"),
+    # the ground heartbeat silent: nobody can command us; hold from every nominal phase, land after ground_land_after
+    _rule(P.TAKEOFF, GroundLost, P.HOLD),
+    _rule({P.HOVER, P.FORMATION}, GroundLost, P.HOLD, A.AUTOPILOT_HOLD),
+    _rule(P.HOLD, GroundLost, None),
+    _rule(WINDING_DOWN, GroundLost, None),
+    _rule(P.HOLD, GroundRecovered, P.HOVER, guard="ground_only"),
+    _rule(P.HOLD, GroundRecovered, None, guard="ground_hold"),
     _rule(P.HOLD, HoldTimeout, P.FAILSAFE_LAND, A.AUTOPILOT_LAND),
     _rule(FLYING, PilotTakeover, P.STANDDOWN, A.STOP_OFFBOARD),
     _rule(P.STANDDOWN, PilotTakeover, None),
@@ -709,6 +776,8 @@ def _takeoff_ok(sm: FlightStateMachine, ev: Event) -> str | None:
         return "the MAVLink link is down"
     if sm.mocap_ok is False:
         return "mocap is lost"
+    if sm.ground_ok is False:
+        return "the ground station is lost (no ground heartbeat)"
     return None
 
 
@@ -759,6 +828,8 @@ GUARDS: Final[dict[str, Guard]] = {
     "mocap_hold": _one_cause("MocapLost", "mocap"),
     "network_only": _only_cause("NetworkLost"),
     "network_hold": _one_cause("NetworkLost", "the network"),
+    "ground_only": _only_cause("GroundLost"),
+    "ground_hold": _one_cause("GroundLost", "the ground"),
     "link_lost": _link_lost,
     "pilot_flying": _pilot_flying,
 }
@@ -792,13 +863,17 @@ class FlightStateMachine:
     ``hold_before_land``: when given, :meth:`tick` raises HoldTimeout that
     many seconds after a HOLD gains its first cause other than MocapLost.
     ``history_limit`` bounds ``history`` (the oldest transitions are dropped).
+    ``ground_land_after``: the delay of a hold for GroundLost (default ``hold_before_land``).
     """
 
     def __init__(self, hold_before_land: float | None = None, history_limit: int = 1000,
-                 hover_offboard: bool = False) -> None:
+                 hover_offboard: bool = False, ground_land_after: float | None = None) -> None:
         if hold_before_land is not None and not (math.isfinite(hold_before_land) and hold_before_land > 0):
             raise ValueError(f"hold_before_land must be finite and > 0, got {hold_before_land!r}")
+        if ground_land_after is not None and not (math.isfinite(ground_land_after) and ground_land_after > 0):
+            raise ValueError(f"ground_land_after must be finite and > 0, got {ground_land_after!r}")
         self.hold_before_land = hold_before_land
+        self.ground_land_after = ground_land_after
         self.hover_offboard = bool(hover_offboard)  # HOVER in OFFBOARD on the daemon's own hold setpoints
         self.history_limit = max(1, int(history_limit))
         self.phase: Phase = Phase.BOOT
@@ -807,6 +882,7 @@ class FlightStateMachine:
         # facts, updated by every event of their kind (None: not known yet)
         self.link_ok: bool | None = None
         self.mocap_ok: bool | None = None
+        self.ground_ok: bool | None = None  # the ground heartbeat (None: never heard, or not checked)
         self.exit_requested = False
         self.last_error: str | None = None
         self.offboard_refusal: str | None = None
@@ -828,8 +904,8 @@ class FlightStateMachine:
 
     @classmethod
     def from_config(cls, safety: Any, **kwargs: Any) -> FlightStateMachine:
-        """From a ``SafetyConfig`` (uses ``hold_before_land``)."""
-        return cls(hold_before_land=safety.hold_before_land, **kwargs)
+        """From a ``SafetyConfig`` (uses ``hold_before_land`` and ``ground_land_after``)."""
+        return cls(hold_before_land=safety.hold_before_land, ground_land_after=safety.ground_land_after, **kwargs)
 
     # ---------------------------------------------------------------- queries
 
@@ -871,6 +947,8 @@ class FlightStateMachine:
             flags |= HealthFlag.PX4_LINK_LOST
         if self.phase is Phase.HOLD and "GeofenceBreach" in self.hold_causes:
             flags |= HealthFlag.GEOFENCE_BREACH
+        if self.ground_ok is False:
+            flags |= HealthFlag.GROUND_LOST
         return flags
 
     @property
@@ -983,6 +1061,8 @@ class FlightStateMachine:
             self.mocap_ok = False
         elif isinstance(event, MocapRecovered):
             self.mocap_ok = True
+        elif isinstance(event, (GroundLost, GroundRecovered)):
+            self.ground_ok = isinstance(event, GroundRecovered)
         elif isinstance(event, (LinkLost, VehicleLost)):
             self.link_ok = False
         elif isinstance(event, (LinkRecovered, VehicleConnected)):
@@ -1006,11 +1086,21 @@ class FlightStateMachine:
             if isinstance(event, _HOLD_CAUSES):
                 cause = type(event).__name__
                 self.hold_causes.add(cause)
-                if cause != "MocapLost" and self.hold_deadline is None and self.hold_before_land is not None:
-                    self.hold_deadline = now + self.hold_before_land
+                delay = self._land_after(cause)
+                if delay is not None and (self.hold_deadline is None or now + delay < self.hold_deadline):
+                    self.hold_deadline = now + delay
             elif type(event) in _RECOVERED_CAUSE:
                 self.hold_causes.discard(_RECOVERED_CAUSE[type(event)])
         elif src is Phase.HOLD:
             self.hold_causes, self.hold_since, self.hold_deadline = set(), None, None
         if dst is not Phase.FORMATION and src is Phase.FORMATION:
             self.epoch = None
+
+    def _land_after(self, cause: str) -> float | None:
+        """How long a hold for ``cause`` lasts before HoldTimeout (None: no timer; MocapLost escalates
+        through MocapLostLong instead)."""
+        if cause == "MocapLost":
+            return None
+        if cause == "GroundLost" and self.ground_land_after is not None:
+            return self.ground_land_after
+        return self.hold_before_land

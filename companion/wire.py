@@ -180,8 +180,9 @@ class FlightMode(IntEnum):
 
 
 class HealthFlag(IntFlag):
-    """Health bit field (STATE and HEALTH ``flags``). Bits 8..15 are reserved
-    in version 1 and must be zero."""
+    """Health bit field (STATE and HEALTH ``flags``). Bits 9..15 are reserved
+    in version 1 and must be zero (bit 8, GROUND_LOST, was added within
+    version 1; see docs/wire_format.md, *Versioning*)."""
 
     NONE = 0
     MOCAP_STALE = 1 << 0
@@ -192,9 +193,10 @@ class HealthFlag(IntFlag):
     BATTERY_LOW = 1 << 5
     GEOFENCE_BREACH = 1 << 6
     ESTIMATOR_DEGRADED = 1 << 7
+    GROUND_LOST = 1 << 8  # the ground heartbeat, heard before, is silent past safety.ground_timeout
 
 
-_HEALTH_FLAGS_KNOWN: Final = 0x00FF
+_HEALTH_FLAGS_KNOWN: Final = 0x01FF
 
 
 class Frame(IntEnum):

@@ -112,7 +112,8 @@ def cmd_swarm(args) -> int:
         cfg = cfg.model_copy(update={"vehicle": cfg.vehicle.model_copy(update={"plant": args.plant})})
     out = Path(args.out)
     try:
-        info = swarm.run(cfg, out, args.duration, figures=not args.no_figures)
+        info = swarm.run(cfg, out, args.duration, figures=not args.no_figures, tls=not args.no_tls,
+                         routers=args.routers)
     except TimeoutError as exc:
         print(f"sim-harness: swarm mission failed: {exc} (logs in {out})", file=sys.stderr)
         return 1
@@ -121,6 +122,26 @@ def cmd_swarm(args) -> int:
     for j, fs in info["failsafes"].items():
         print(f"sim-harness: agent {j} had a failsafe: {fs[0][:200]}", file=sys.stderr)
     return 0 if all(c == 0 for c in info["exit_codes"].values()) and not info["failsafes"] else 1
+
+
+def cmd_faults(args) -> int:
+    from . import fault_matrix
+
+    try:
+        cfg = load_config(args.config) if args.config else load_config(fault_matrix.SCENARIO)
+    except ConfigError as exc:
+        print(f"sim-harness: error: {exc.first()}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    try:
+        rows = fault_matrix.run(cfg, out, args.case, figures=not args.no_figures)
+    except ValueError as exc:
+        print(f"sim-harness: error: {exc}", file=sys.stderr)
+        return 2
+    for r in rows:
+        print(f"{'pass' if r['ok'] else 'FAIL'}  {r['case']:<18} {r['observed'][:160]}")
+    print(f"{sum(r['ok'] for r in rows)} of {len(rows)} cases pass; table in {out / 'faults.md'}")
+    return 0 if all(r["ok"] for r in rows) else 1
 
 
 def cmd_paper_flights(args) -> int:
@@ -238,7 +259,20 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--duration", type=float, default=20.0, metavar="S", help="seconds of formation (default 20)")
     sw.add_argument("--plant", choices=["ideal", "realistic"], help="override vehicle.plant")
     sw.add_argument("--no-figures", action="store_true")
+    sw.add_argument("--routers", type=int, choices=[1, 2], default=1,
+                    help="zenoh routers (default 1; 2: redundant, the daemons in peer mode connected to both, "
+                         "see docs/keys.md, Router redundancy)")
+    sw.add_argument("--no-tls", action="store_true",
+                    help="plain tcp, no access control, unsigned commands (default: the swarm's own keys in "
+                         "OUT/keys, mutual TLS, access control on the router, signed commands)")
     sw.set_defaults(func=cmd_swarm)
+    fa = sub.add_parser("faults", help="the fault matrix: each network fault and attack on real processes over "
+                                       "real zenoh (TLS on), with the safe behaviour expected and observed")
+    fa.add_argument("--config", metavar="FILE", help="swarm.yaml (default: the embedded 3-agent faults scenario)")
+    fa.add_argument("--out", required=True, metavar="DIR")
+    fa.add_argument("--case", action="append", metavar="NAME", help="run only this case (repeatable)")
+    fa.add_argument("--no-figures", action="store_true")
+    fa.set_defaults(func=cmd_faults)
     st = sub.add_parser("sitl", help="fly the swarm on real PX4 SITL (SIH) instances: PX4_SITL=<build dir>")
     st.add_argument("--config", required=True, metavar="FILE")
     st.add_argument("--out", required=True, metavar="DIR")

@@ -50,7 +50,7 @@ from companion.config import SwarmConfig
 from companion.core.formation import sample
 from companion.scenario import build
 
-from .swarm import Swarm, daemon_log_facts, failsafes_of, in_mode
+from .swarm import Swarm, daemon_log_facts, failsafes_of, harness_transport, in_mode
 
 AIRFRAME = "10040"  # sihsim_quadx
 SIM_MODEL = "sihsim_quadx"
@@ -159,12 +159,10 @@ class Px4Instance:
         self._logs.clear()
 
 
-def derive_sitl_config(cfg: SwarmConfig, out: Path, port: int, origin) -> dict:
+def derive_sitl_config(cfg: SwarmConfig, out: Path, port: int, origin, tls: bool = True) -> dict:
     """The swarm config every process reads: mavsdk vehicles on SITL's instance ports, mocap
     over zenoh from the bridge's px4-sitl source in one ENU frame around ``origin``."""
-    data = cfg.model_dump(mode="json", exclude_none=True)
-    data["transport"] = {**data.get("transport", {}), "mode": "client",
-                         "connect": [f"tcp/127.0.0.1:{port}"], "listen": []}
+    data = harness_transport(cfg.model_dump(mode="json", exclude_none=True), out, port, tls)
     data["vehicle"] = {**data.get("vehicle", {}), "driver": "mavsdk", "connection": "udpin://0.0.0.0:14540",
                        "instance_ports": True, "mocap_forward": "vision_position"}
     data["vehicle"]["ekf_origin"] = {**data["vehicle"].get("ekf_origin", {}), "mode": "auto",
@@ -254,7 +252,7 @@ class SitlSwarm(Swarm):
         self.build_dir, self.origin, self.spawn = build_dir, origin, spawn
         self.params = {**MOCAP_PARAMS, **(params or {})}
         super().__init__(cfg, out, keep_vehicles=True, **kw)
-        data = derive_sitl_config(cfg, out, self.port, origin)
+        data = derive_sitl_config(cfg, out, self.port, origin, self.tls)
         self.config_path.write_text(yaml.safe_dump(data, sort_keys=False))
         self.px4: list[Px4Instance] = []
         self.bridge: subprocess.Popen | None = None

@@ -9,6 +9,13 @@ the ground like an operator: takeoff, wait for every agent to hover, start
 with a common epoch, fly ``duration`` seconds of formation, land, SIGTERM.
 Leaves DIR/swarm.yaml (the derived config), DIR/agent<i>.log, the flight
 records in DIR/records/ and, with figures, DIR/figures/.
+
+The harness's ground publishes the ground heartbeat (companion.ground) from a
+thread for as long as it runs, as ``ctl monitor`` and the mocap bridge do in
+the field. With ``--routers 2`` it starts two routers (the second connected
+to the first) and the daemons run in peer mode, listening on loopback and
+connected to both (docs/keys.md, *Router redundancy*): killing either router
+changes nothing the agents hear.
 """
 
 from __future__ import annotations
@@ -37,12 +44,44 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def derive_config(cfg: SwarmConfig, out: Path, port: int, *, keep_vehicles: bool = False) -> Path:
-    """The config every process of the harness reads: client mode to the local
-    router, records under out/records, and (unless keep_vehicles) sim vehicles and mocap."""
-    data = cfg.model_dump(mode="json", exclude_none=True)
+def harness_transport(data: dict, out: Path, port: int, tls: bool = True) -> dict:
+    """Client mode to the harness's router on ``port``. With ``tls`` (the default), mutual TLS with the swarm's
+    own keys (made once in out/keys by ``companion keys init``'s code), access control on the router and
+    signed commands: the harness flies the security a field swarm runs (docs/security.md)."""
+    scheme = "tls" if tls else "tcp"
     data["transport"] = {**data.get("transport", {}), "mode": "client",
-                         "connect": [f"tcp/127.0.0.1:{port}"], "listen": []}
+                         "connect": [f"{scheme}/127.0.0.1:{port}"], "listen": []}
+    if tls:
+        keydir = out / "keys"
+        if not (keydir / "ca.pem").exists():
+            from companion.security import init_keys
+
+            init_keys(keydir, [a["id"] for a in data["agents"]],
+                      prefix=data["transport"].get("key_prefix") or data["swarm"])
+        data["security"] = {**data.get("security", {}), "enabled": True, "keys": str(keydir.resolve())}
+    else:
+        data["security"] = {**data.get("security", {}), "enabled": False}
+    return data
+
+
+def redundant_transport(data: dict, endpoints: list[str], mode: str = "peer") -> dict:
+    """Every router in ``endpoints`` in ``transport.connect``. In peer mode (the default) each daemon also
+    listens on a loopback port of the routers' scheme (tcp or tls), so that the daemons link to each other
+    directly (gossip) and no router is on the path between two agents (docs/keys.md, *Router redundancy*)."""
+    scheme = endpoints[0].split("/", 1)[0]
+    data["transport"] = {**data.get("transport", {}), "mode": mode, "connect": list(endpoints),
+                         "listen": [f"{scheme}/127.0.0.1:0"] if mode == "peer" else []}
+    return data
+
+
+def derive_config(cfg: SwarmConfig, out: Path, port: int, *, keep_vehicles: bool = False, tls: bool = True,
+                  endpoints: list[str] | None = None, mode: str | None = None) -> Path:
+    """The config every process of the harness reads: client mode to the local router (TLS unless
+    ``tls`` is off), records under out/records, and (unless keep_vehicles) sim vehicles and mocap.
+    ``endpoints``: more than one router (peer mode unless ``mode`` says otherwise, see redundant_transport)."""
+    data = harness_transport(cfg.model_dump(mode="json", exclude_none=True), out, port, tls)
+    if endpoints and (len(endpoints) > 1 or mode):
+        data = redundant_transport(data, endpoints, mode or "peer")
     if not keep_vehicles:
         data["vehicle"] = {**data.get("vehicle", {}), "driver": "sim"}
         for a in data["agents"]:
@@ -81,12 +120,19 @@ class Swarm:
     """Processes of one harness run; ``close()`` always ends every one of them."""
 
     def __init__(self, cfg: SwarmConfig, out: Path, *, python: str = sys.executable, env: dict | None = None,
-                 keep_vehicles: bool = False):
+                 keep_vehicles: bool = False, tls: bool = True, routers: int = 1, mode: str | None = None):
+        """``routers``: how many routers (2: redundant, see redundant_transport); ``mode``: the daemons'
+        zenoh mode (default client with one router, peer with more)."""
         self.cfg = cfg
         self.out = out
         out.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
-        self.config_path = derive_config(cfg, out, self.port, keep_vehicles=keep_vehicles)
+        self.ports = [self.port] + [free_port() for _ in range(max(1, routers) - 1)]
+        self.tls = tls
+        self.config_path = derive_config(cfg, out, self.port, keep_vehicles=keep_vehicles, tls=tls,
+                                         endpoints=self.connect(), mode=mode)
+        self.routers: list[subprocess.Popen] = []
+        self.ground = None  # the ground heartbeat thread (start_ground)
         self.python = python
         self.env = {**os.environ, **(env or {})}
         self.router: subprocess.Popen | None = None
@@ -94,21 +140,63 @@ class Swarm:
         self._logs = []
 
     def connect(self) -> list[str]:
-        return [f"tcp/127.0.0.1:{self.port}"]
+        """Every router's endpoint (the first is the one a single-router harness has)."""
+        return [f"{'tls' if self.tls else 'tcp'}/127.0.0.1:{port}" for port in self.ports]
+
+    def router_args(self, i: int = 0) -> list[str]:
+        """Router ``i``'s command line (it connects to the routers before it): the TLS + access-control
+        router.json5 of out/keys when TLS is on."""
+        args = [self.python, "-m", "companion.transport.router", "--listen", self.connect()[i]]
+        for other in self.connect()[:i]:
+            args += ["--connect", other]
+        if self.tls:
+            args += ["--zenoh-config", str(self.out / "keys" / "router.json5")]
+        return args
 
     def start(self, ids=None) -> None:
-        log = open(self.out / "router.log", "w")
-        self._logs.append(log)
-        self.router = subprocess.Popen([self.python, "-m", "companion.transport.router", "--listen",
-                                        f"tcp/127.0.0.1:{self.port}"], stdout=log, stderr=subprocess.STDOUT,
-                                       env=self.env)
-        _wait_port(self.port, 10.0)
+        for i in range(len(self.ports)):
+            self.start_router(i)
         self.start_ground()
         for i in ids or [a.id for a in self.cfg.agents]:
             self.start_agent(i)
 
+    def start_router(self, i: int = 0) -> subprocess.Popen:
+        """Router ``i`` (its log: router.log for the first, router<i + 1>.log for the others)."""
+        log = open(self.out / ("router.log" if i == 0 else f"router{i + 1}.log"), "w")
+        self._logs.append(log)
+        p = subprocess.Popen(self.router_args(i), stdout=log, stderr=subprocess.STDOUT, env=self.env)
+        self.routers.append(p)
+        if i == 0:
+            self.router = p
+        _wait_port(self.ports[i], 10.0)
+        return p
+
+    def kill_router(self, i: int, sig=signal.SIGKILL) -> None:
+        """A router fault: router ``i`` killed (SIGKILL: its sockets close without a goodbye) or hung
+        (SIGSTOP: its links stay open and forward nothing, as when its host vanishes; close() resumes it)."""
+        p = self.routers[i]
+        if p.poll() is None:
+            p.send_signal(sig)
+            if sig == signal.SIGKILL:
+                p.wait(10)
+
     def start_ground(self) -> None:
-        """What else the ground runs once the router is up, before the daemons (nothing here)."""
+        """What the ground runs once the routers are up, before the daemons: the ground heartbeat, from a
+        thread of this process with its own session (companion.ground)."""
+        from companion.ctl import _transport
+        from companion.ground import HeartbeatThread
+
+        cfg = self.load()
+        self.ground = HeartbeatThread(_transport(cfg, self.connect()), cfg.transport.key_prefix or cfg.swarm)
+        self.ground.start()
+        if not self.ground.ready.wait(30.0) or self.ground.error is not None:
+            raise RuntimeError(f"the harness's ground heartbeat could not start: {self.ground.error}")
+
+    def stop_ground(self) -> None:
+        """The ground heartbeat stops (a ground fault: the daemons that heard it hold, then land)."""
+        if self.ground is not None:
+            self.ground.stop()
+            self.ground = None
 
     def start_agent(self, i: int) -> subprocess.Popen:
         log = open(self.out / f"agent{i}.log", "w")
@@ -152,8 +240,10 @@ class Swarm:
         return {i: p.poll() for i, p in self.agents.items()}
 
     def close(self) -> None:
-        for p in list(self.agents.values()) + ([self.router] if self.router else []):
+        self.stop_ground()
+        for p in list(self.agents.values()) + self.routers:
             if p.poll() is None:
+                p.send_signal(signal.SIGCONT)  # one hung by kill_router(SIGSTOP) must run to end
                 p.terminate()
                 try:
                     p.wait(10)
@@ -241,8 +331,9 @@ def failsafes_of(transitions: dict) -> dict:
     return {j: f for j, f in out.items() if f}
 
 
-def run(cfg: SwarmConfig, out: Path, duration: float, figures: bool = True) -> dict:
-    swarm = Swarm(cfg, out)
+def run(cfg: SwarmConfig, out: Path, duration: float, figures: bool = True, tls: bool = True,
+        routers: int = 1) -> dict:
+    swarm = Swarm(cfg, out, tls=tls, routers=routers)
     try:
         swarm.start()
         info = asyncio.run(mission(swarm, duration))

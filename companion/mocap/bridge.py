@@ -17,7 +17,10 @@ adds the configured noise, delays it by the configured latency, encodes it and
 publishes it from that thread (a zenoh put; no event-loop hop). The event
 loop watches the bodies: one missing for ``missing_after`` is logged once per
 episode (at most every :data:`LOG_INTERVAL` s per body), and again when it is
-back. On SIGTERM / SIGINT (or after ``--duration``) the bridge stops the
+back. While poses flow it also publishes the ground heartbeat once a second
+(companion.ground, ``<prefix>/ground/health``): once the daemons have heard
+it, a bridge that stops in the air makes them hold, then land.
+On SIGTERM / SIGINT (or after ``--duration``) the bridge stops the
 source, closes the zenoh session, prints per-body counts and exits 0. A bad
 config or a source it cannot reach is one error line and exit 2.
 
@@ -225,6 +228,9 @@ class Bridge(Sink):
         self._source_done = threading.Event()
         self._first_pose = threading.Event()
         self._invalid_logged = -math.inf
+        from ..ground import GroundHeartbeat
+
+        self.heartbeat = GroundHeartbeat(transport, self.prefix, clock=clock)  # the daemons' "ground is there"
 
     # ---------------------------------------------------------------- sink (source thread)
 
@@ -390,6 +396,7 @@ class Bridge(Sink):
                     log.info("%s ended", self.source.describe())
                     break
                 self.check_missing(self.clock())
+                self.heartbeat.tick()
                 timeout = MONITOR_PERIOD if end is None else min(MONITOR_PERIOD, end - loop.time())
                 if timeout <= 0:
                     break
@@ -491,6 +498,7 @@ def keep_forever(obj) -> None:
 def build(cfg: SwarmConfig, source: str | None = None, connect: list[str] | None = None):
     """(bridge, transport) for a config; BridgeError for a mapping or source it cannot use."""
     from ..ctl import _transport
+    from ..security import MOCAP_BRIDGE
 
     name = source or cfg.mocap.bridge.source
     if source and source != cfg.mocap.bridge.source:
@@ -498,7 +506,7 @@ def build(cfg: SwarmConfig, source: str | None = None, connect: list[str] | None
             update={"bridge": cfg.mocap.bridge.model_copy(update={"source": source})})})
     cls = source_class(name)
     src = cls(cfg, cls.resolve(cfg))
-    tr = _transport(cfg, connect)
+    tr = _transport(cfg, connect, MOCAP_BRIDGE)
     return Bridge(cfg, src, tr), tr
 
 

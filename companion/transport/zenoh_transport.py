@@ -29,20 +29,27 @@ import re
 import threading
 import time
 import weakref
-from typing import Any
+from typing import Any, Callable
 
 import zenoh
 
-from companion.config import TransportConfig
+from dataclasses import dataclass
+
+from companion.config import SwarmConfig, TransportConfig
+from companion.security import Identity, access_control, load_identity, tls_config
 from companion.transport.base import Handler, QueryHandler, Transport, TransportError
 
-__all__ = ["ZenohTransport", "build_config"]
+__all__ = ["ZenohTransport", "build_config", "for_swarm", "SessionSecurity", "session_security"]
 
 _log = logging.getLogger("companion.transport.zenoh")
 
 #: Largest payload handed on (bytes). The largest wire message is a HEALTH with 255 edges, about 5 KB;
 #: anything much larger is not ours and is dropped (counted as ``dropped_oversize``) before it is copied.
 MAX_PAYLOAD = 65536
+#: zenoh's own limit (``transport/link/rx/max_message_size``, default 1 GiB): a message larger than this, after
+#: defragmentation, is dropped by zenoh itself, the link stays up. MAX_PAYLOAD plus as much again for the key,
+#: encoding, timestamp and attachment. Not applied to shared memory (same host; SHM is on by default).
+RX_MAX_MESSAGE_SIZE = 2 * MAX_PAYLOAD
 #: ``subscribe(latest=True)``: samples waiting for the loop beyond which only the newest per key is kept.
 LATEST_BACKLOG = 64
 
@@ -66,12 +73,54 @@ def _insert(conf: zenoh.Config, key: str, value: Any, what: str) -> None:
         raise TransportError(f"{what} {key!r} = {text}: {_zmsg(exc)}") from None
 
 
-def build_config(cfg: TransportConfig) -> zenoh.Config:
+@dataclass(frozen=True)
+class SessionSecurity:
+    """What a session needs for the swarm's mutual TLS (``security.enabled``): its identity's files, and
+    the access-control config applied to links that connect to it (None: it does not listen)."""
+
+    identity: Identity
+    acl: dict | None = None
+    verify_names: bool = True
+
+
+def session_security(cfg: SwarmConfig, name: str) -> SessionSecurity | None:
+    """The security of identity ``name``'s session under ``cfg`` (None when ``security.enabled`` is off).
+    Raises :class:`~companion.security.SecurityError` naming a missing or foreign key file."""
+    if not cfg.security.enabled:
+        return None
+    ident = load_identity(cfg.security.keys, name)
+    listens = bool(cfg.transport.listen) and cfg.transport.mode == "peer"
+    acl = access_control(cfg.transport.key_prefix or cfg.swarm, [a.id for a in cfg.agents]) if listens else None
+    return SessionSecurity(ident, acl, cfg.security.verify_names)
+
+
+def for_swarm(cfg: SwarmConfig, name: str, connect: list[str] | None = None,
+              clock: Callable[[], float] = time.time) -> "ZenohTransport":
+    """The transport identity ``name`` (``security.GROUND``, ``security.drone(3)``, ...) uses in ``cfg``'s
+    swarm; ``connect`` replaces the config's endpoints. Every identity but a drone's is a client of the
+    connect endpoints (when there are any), listening nowhere."""
+    tc = cfg.transport
+    if connect:
+        tc = tc.model_copy(update={"connect": list(connect), "listen": []})
+    if not name.startswith("drone-") and tc.connect:
+        # The ground's tools never listen where the drones do, nor on zenoh's default listener (plain tcp on every
+        # interface). With one router they are its clients. With several, in peer mode, a client would hang with
+        # a hung router for zenoh's 10 s lease, so they stay peers of every router, listening on loopback only.
+        if tc.mode == "peer" and len(tc.connect) > 1:
+            scheme = "tls" if cfg.security.enabled else "tcp"
+            tc = tc.model_copy(update={"listen": [f"{scheme}/127.0.0.1:0"]})
+        else:
+            tc = tc.model_copy(update={"mode": "client", "listen": []})
+    return ZenohTransport(tc, security=session_security(cfg, name), clock=clock)
+
+
+def build_config(cfg: TransportConfig, security: SessionSecurity | None = None) -> zenoh.Config:
     """Build the zenoh session config for ``cfg``.
 
     Sets ``mode``, ``connect/endpoints``, ``listen/endpoints`` (only when
     given; zenoh's default otherwise), ``scouting/multicast/enabled`` and
-    ``timestamping/enabled`` (``{router: true, peer: ts, client: ts}``), then
+    ``timestamping/enabled`` (``{router: true, peer: ts, client: ts}``) and
+    ``transport/link/rx/max_message_size`` (:data:`RX_MAX_MESSAGE_SIZE`), then
     applies every ``cfg.zenoh`` passthrough entry (zenoh config path -> value,
     JSON-encoded) with ``insert_json5``, so passthrough entries win.
     Raises :class:`TransportError` naming the key that zenoh rejects.
@@ -86,6 +135,12 @@ def build_config(cfg: TransportConfig) -> zenoh.Config:
     ts = bool(cfg.timestamping)
     _insert(conf, "timestamping/enabled", {"router": True, "peer": ts, "client": ts},
             "transport.timestamping: zenoh key")
+    _insert(conf, "transport/link/rx/max_message_size", RX_MAX_MESSAGE_SIZE, "zenoh key")
+    if security is not None:
+        _insert(conf, "transport/link/tls", tls_config(security.identity, listen=bool(cfg.listen),
+                                                       verify_names=security.verify_names), "security: zenoh key")
+        if security.acl is not None:
+            _insert(conf, "access_control", security.acl, "security: zenoh key")
     for key, value in cfg.zenoh.items():
         _insert(conf, str(key), value, "transport.zenoh passthrough key")
     return conf
@@ -117,8 +172,12 @@ else:  # pragma: no cover - CPython < 3.9
 class ZenohTransport(Transport):
     """A :class:`Transport` over one zenoh session (peer or client mode)."""
 
-    def __init__(self, cfg: TransportConfig, *, loop: asyncio.AbstractEventLoop | None = None) -> None:
+    def __init__(self, cfg: TransportConfig, *, loop: asyncio.AbstractEventLoop | None = None,
+                 security: SessionSecurity | None = None, clock: Callable[[], float] = time.time) -> None:
+        """clock: the swarm clock receive times are stamped with (``time.time``)."""
         self.cfg = cfg
+        self.security = security
+        self.clock = clock
         self._loop_arg = loop
         self._loop: asyncio.AbstractEventLoop | None = loop
         self._session: zenoh.Session | None = None
@@ -162,7 +221,7 @@ class ZenohTransport(Transport):
         if cfg.mode == "client" and not cfg.connect and not cfg.multicast_scouting:
             raise TransportError("zenoh client mode needs transport.connect endpoints "
                                  "(multicast scouting is off), e.g. tcp/192.168.1.10:7447")
-        conf = build_config(cfg)
+        conf = build_config(cfg, self.security)
         fut = loop.run_in_executor(None, zenoh.open, conf)
         try:
             session = await asyncio.shield(fut)
@@ -179,6 +238,9 @@ class ZenohTransport(Transport):
 
     def _open_error(self, exc: BaseException) -> str:
         cfg, msg = self.cfg, _zmsg(exc)
+        if self.security is not None:
+            msg += (f" [mutual TLS as {self.security.identity.name!r}: the router must run the swarm's TLS config "
+                    f"(router.json5 from 'companion keys init') with the same CA]")
         if cfg.mode == "client":
             return (f"zenoh client could not connect to {', '.join(cfg.connect) or 'any router'}"
                     f" (is the router running and reachable?): {msg}")
@@ -273,8 +335,10 @@ class ZenohTransport(Transport):
                 inflight[0] -= 1
             self._dispatch(handler, key, data, t)
 
+        clock = self.clock
+
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh callback thread
-            t = time.time()
+            t = clock()
             try:
                 if len(sample.payload) > MAX_PAYLOAD:  # before copying it: a flood of these costs no memory
                     self._count("dropped_oversize")

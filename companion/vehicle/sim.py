@@ -141,8 +141,9 @@ class SimVehicle(Vehicle):
             self.setpoints_received += 1
 
     def safe_setpoint_threadsafe(self) -> None:
-        """Zero velocity, no feed-forward: what the watchdog sends when the loop stalls."""
-        self.set_setpoint(np.zeros(3), np.zeros(3), 0.0)
+        """Zero velocity, no feed-forward: what the watchdog sends when the loop stalls (a zero feed-forward
+        would keep the ideal plant at its velocity)."""
+        self.set_setpoint(np.zeros(3), None, 0.0)
 
     async def start_offboard(self) -> None:
         self._check_link("offboard")

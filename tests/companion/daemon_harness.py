@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from companion import keys, wire
+from companion import keys, security, wire
 from companion.config import parse_config_text
 from companion.core.formation import sample
 from companion.ctl import start_epoch
@@ -53,6 +53,8 @@ class Fleet:
         self.tasks = {}
         self.seq = wire.SeqCounter()
         self.prefix = cfg.transport.key_prefix or cfg.swarm
+        self.signer = (security.CommandSigner(security.load_identity(cfg.security.keys, security.GROUND), self.prefix)
+                       if cfg.security.enabled else None)
 
     async def __aenter__(self):
         await self.ground.start()
@@ -67,9 +69,11 @@ class Fleet:
         await asyncio.wait_for(asyncio.gather(*self.tasks.values(), return_exceptions=True), 10)
         await self.ground.close()
 
-    def cmd(self, command, sender=0, **kw) -> None:
+    def cmd(self, command, sender=0, signer=None, **kw) -> None:
+        """signer: a security.CommandSigner (security.enabled configs); default the ground's, if it has one."""
         m = wire.Cmd(sender=sender, seq=self.seq.next(wire.Kind.CMD), send_time=time.time(), command=command, **kw)
-        self.ground.publish(keys.cmd(self.prefix), m.encode())
+        signer = signer or self.signer
+        self.ground.publish(keys.cmd(self.prefix), m.encode() if signer is None else signer.sign(m.encode()))
 
     def fault(self, i: int, name: str) -> None:
         self.ground.publish(keys.sim_fault(self.prefix, i), name.encode())

@@ -178,3 +178,13 @@ def test_mocap_land_after_not_longer_than_mocap_timeout_is_a_config_error(paper_
 def test_mocap_timeout_raised_past_the_default_land_after_is_named(paper_yaml):
     (line,) = _bad(paper_yaml.replace("  max_velocity: 3.5", "  mocap_timeout: 2.5\n  max_velocity: 3.5"))
     assert "safety.mocap_land_after: 2 s must be longer than safety.mocap_timeout = 2.5 s" in line
+
+
+def test_a_clock_offset_is_for_sim_vehicles_only(paper_yaml):
+    from companion.config import ConfigError, parse_config_text
+
+    text = paper_yaml.replace("\nsim:\n", "\nsim:\n  clock_offsets: {2: 0.3}\n", 1)
+    assert parse_config_text(text).sim.clock_offsets == {2: 0.3}
+    text += "\nvehicle: {driver: mavsdk}\n"
+    with pytest.raises(ConfigError, match="sim.clock_offsets.*sim vehicles only"):
+        parse_config_text(text)

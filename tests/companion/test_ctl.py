@@ -70,3 +70,36 @@ def test_the_ground_computes_df_against_the_slots_the_start_assigned():
                                          mode=wire.FlightMode.FORMATION), now)
     hv = sample(view.sc.formation, [5], cfg.T).hv[0]
     assert view.formation_error() == pytest.approx(float(np.sqrt((hv ** 2).sum())), abs=1e-9)  # velocity part only
+
+
+def test_monitor_publishes_the_ground_heartbeat_and_status_does_not():
+    import asyncio
+    import socket
+
+    from companion import keys
+    from companion.config import TransportConfig
+    from companion.ctl import watch
+    from companion.transport.zenoh_transport import ZenohTransport
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    cfg = make_config()
+    listener = ZenohTransport(TransportConfig(mode="peer", listen=[ep]))
+    got = []
+
+    async def go():
+        await listener.start()
+        try:
+            listener.subscribe(keys.ground(cfg.transport.key_prefix or cfg.swarm), lambda k, p, t: got.append(p))
+            await watch(cfg, 1.5, connect=[ep])  # what status and start listen with
+            await asyncio.sleep(0.3)
+            quiet = len(got)
+            await watch(cfg, 1.5, connect=[ep], live=True)  # monitor
+            await asyncio.sleep(0.3)
+            return quiet, len(got)
+        finally:
+            await listener.close()
+    quiet, loud = asyncio.run(asyncio.wait_for(go(), 30))
+    assert quiet == 0 and loud >= 1
+    assert wire.decode(wire.Kind.HEALTH, got[0], expected_id=0).sender == 0

@@ -1,6 +1,7 @@
 """The daemon's behaviour, in this process: real Daemon objects, sim vehicles, the memory transport."""
 
 import asyncio
+import logging
 import math
 import time
 
@@ -93,13 +94,18 @@ def test_edge_drops_above_tau_max_and_comes_back():
     run(go())
 
 
-def test_lost_neighbour_loses_its_edge_while_the_formation_goes_on():
+def test_a_lost_neighbour_on_the_ground_loses_its_edge_while_the_formation_goes_on():
     async def go():
         cfg = make_config()
         bus = MemoryBus()
         async with Fleet(cfg, bus=bus) as f:
-            await f.formation()
-            await asyncio.sleep(0.5)
+            for i in (1, 2, 3):  # agent 4 stays on the ground (one last heard in the air holds the others)
+                f.cmd(wire.Command.TAKEOFF, target=i, arg=cfg.vehicle.takeoff_altitude)
+            await f.until_phase("HOVER", 10, ids=[1, 2, 3])
+            epoch = time.time() + 0.5
+            f.cmd(wire.Command.START, epoch=math.ceil(epoch / cfg.T) * cfg.T)
+            await f.until_phase("FORMATION", 5, ids=[1, 2, 3])
+            await asyncio.sleep(1.0)
             _silence(bus, "agent4")
             d1 = f.daemons[1]
             await f.until(lambda: d1.neighbours.edges(d1.clock.k_now(), {4: 1.0}, time.time())[0].why == "stale",
@@ -140,7 +146,9 @@ def test_malformed_messages_are_counted_and_dropped_while_the_loop_keeps_its_rat
             rate = (d.stats.ticks - ticks0) / (time.time() - t0)
             counts = d.drops.as_dict()
             for reason in ("short", "nonfinite", "version", "id_mismatch", "future", "magic"):
-                assert counts.get(reason, 0) >= 50, (reason, counts)
+                assert counts.get(reason, 0) >= 1, (reason, counts)  # the first of each fits in the burst
+            assert counts.get("rate_limited", 0) > 0  # 350 a second on agent 2's key: most never decoded
+            assert sum(counts.values()) >= 50 * (len(bad) + 1), counts  # and every one counted
             assert 18 <= rate <= 21
             assert 2 not in d.neighbours.links or d.neighbours.links[2].received == 0
     run(go())
@@ -165,7 +173,7 @@ def test_mocap_loss_holds_then_lands():
             await f.until_phase("FAILSAFE_LAND", 3, ids=[1])
             await f.until(lambda: f.phases()[1] in ("LANDED", "CONNECTED"), 10, "landed")
             assert not f.daemons[1].vehicle.state().in_air
-            assert all(f.phases()[i] == "FORMATION" for i in (2, 3, 4))
+            assert all(f.phases()[i] == "HOVER" for i in (2, 3, 4))  # they stopped for it (PeerHold)
     run(go())
 
 
@@ -409,9 +417,10 @@ def test_vehicles_that_start_at_one_point_may_spread_but_not_close_in_again():
             assert set(f.phases().values()) == {"FORMATION"}
             d1 = f.daemons[1]
             assert 2 in d1._sep_armed  # they spread out to their circle points
-            f.fault(2, "pilot_takeover")  # agent 2 stops; put agent 1's formation point onto it
+            # agent 2 stops where it is, still in formation; agent 1's formation point goes onto it
             p2 = f.daemons[2].vehicle.state().position
-            d1.formation = type(d1.formation)(np.array([[p2[0], p2[1]], [0.0, 3.0], [3.0, 0.0], [0.0, -3.0]]))
+            still = type(d1.formation)(np.array([[p2[0], p2[1]], [p2[0], p2[1]], [3.0, 0.0], [0.0, -3.0]]))
+            d1.formation = f.daemons[2].formation = still
             await f.until(lambda: f.phases()[1] == "HOLD", 8, "separation hold")
     run(go())
 
@@ -550,7 +559,8 @@ def test_one_silent_agent_is_no_network_loss_for_the_others():
             await asyncio.sleep(0.5)
             _silence(bus, "agent4")
             await asyncio.sleep(2.0)
-            assert [f.phases()[i] for i in (1, 2, 3)] == ["FORMATION"] * 3
+            # it was last heard in the air: the others hover for it (PeerHold), they do not hold and land
+            assert [f.phases()[i] for i in (1, 2, 3)] == ["HOVER"] * 3
             assert not any(d._network_down for i, d in f.daemons.items() if i != 4)
     run(go())
 
@@ -570,7 +580,7 @@ def test_a_flood_of_malformed_commands_logs_a_line_not_a_line_each(caplog):
     assert 1 <= len(dropped) <= 2
 
 
-def test_an_agent_whose_clock_is_off_the_swarms_refuses_start_and_the_others_fly(caplog):
+def test_an_agent_whose_clock_is_off_the_swarms_refuses_start_and_the_others_take_it(caplog):
     async def go():
         cfg = make_config()
         bus = MemoryBus()
@@ -591,3 +601,125 @@ def test_an_agent_whose_clock_is_off_the_swarms_refuses_start_and_the_others_fly
     with caplog.at_level("WARNING", logger="companion"):
         run(go())
     assert any("START refused: this agent's clock is +0.300 s off" in r.getMessage() for r in caplog.records)
+
+
+# ------------------------------------------------------------------ untrusted input (issue 8), handlers called directly
+
+T0 = 1_700_000_000.0  # a swarm-clock time to stamp states with (no clock is read)
+
+
+def _state(sender, k, p, meas=None):
+    t = k * 0.05 if meas is None else meas
+    return wire.State(sender=sender, seq=k % 2**32, send_time=t, k=k, meas_time=t, dim=2, position=(*p, 0.0),
+                      velocity=(0.0, 0.0, 0.0), mode=wire.FlightMode.FORMATION).encode()
+
+
+def _daemon():
+    from companion.daemon import Daemon
+
+    return Daemon(make_config(), 1, transport=MemoryBus().transport("agent1"))
+
+
+def test_a_state_flood_is_rate_limited_per_sender_before_it_is_decoded():
+    d = _daemon()
+    for _ in range(100):  # all at one instant
+        d._on_state(keys.state(d.prefix, 2), b"garbage" * 12, T0)
+    assert d.drops.get("magic") == d._input_limit.burst == 10  # only the burst was decoded
+    assert d.drops.get("rate_limited") == 90
+    d._on_state(keys.state(d.prefix, 3), b"garbage" * 12, T0)  # another sender has its own bucket
+    assert d.drops.get("magic") == 11
+    for i in range(60):  # 1 s later agent 2 has 60 tokens again (3 / T), not more than the burst of 10
+        d._on_state(keys.state(d.prefix, 2), b"garbage" * 12, T0 + 1.0)
+    assert d.drops.get("magic") == 21 and d.drops.get("rate_limited") == 140
+
+
+def test_a_command_flood_is_rate_limited_and_leaves_the_grounds_commands_through():
+    from companion import statemachine as S
+
+    d = _daemon()
+    for _ in range(1000):
+        d._on_cmd(keys.cmd(d.prefix), b"garbage" * 8, T0)
+    assert d.drops.get("magic") == 10 and d.drops.get("rate_limited") == 990
+    takeoff = wire.Cmd(sender=0, seq=1, send_time=T0, command=wire.Command.TAKEOFF, arg=0.5).encode()
+    d._on_cmd(keys.cmd(d.prefix), takeoff, T0)  # the flood did not claim the ground: its bucket is full
+    assert [type(e) for e, _ in d._pending] == [S.CmdTakeoff]
+
+
+def test_a_forged_spike_is_dropped_counted_and_logged_once_a_second_while_the_real_states_are_used(caplog):
+    """Agent 2 at (0.5, -1); someone publishes agent 2 3 m off for 3 s, each just before the real one."""
+    d = _daemon()
+    key = keys.state(d.prefix, 2)
+    k0 = int(T0 / 0.05)
+    d._on_state(key, _state(2, k0, (0.5, -1.0)), k0 * 0.05 + 0.001)
+    with caplog.at_level("WARNING", logger="companion"):
+        for k in range(k0 + 1, k0 + 61):
+            t = k * 0.05
+            d._on_state(key, _state(2, k, (3.5, -1.0)), t + 0.001)
+            d._on_state(key, _state(2, k, (0.5, -1.0)), t + 0.002)
+            (e,) = d.neighbours.edges(k, {2: 1.0}, t + 0.002)
+            assert e.used and e.sample.p[0] == 0.5
+        d._drop_log.flush(logging.getLogger("companion"), (k0 + 61) * 0.05, force=True)
+    assert d.drops.get("implausible_jump") == 60 and d.drops.get("duplicate") == 0
+    lines = [r.getMessage() for r in caplog.records if "STATE" in r.getMessage()]
+    assert lines[0].startswith("STATE dropped: implausible_jump: agent 2, k=")
+    assert "3.00 m from its last state in 0.050 s (at most 0.47 m)" in lines[0]
+    assert 3 <= len(lines) <= 4  # that line, then one summary a second
+    assert all(ln.startswith("dropped ") and ln.endswith(" STATE samples in the last 1.0 s: implausible_jump "
+                                                        + ln.split()[1]) for ln in lines[1:-1])
+    assert sum(int(ln.split()[1]) for ln in lines[1:]) == 59  # every drop but the first in a summary
+
+
+
+# ------------------------------------------------------------------ the ground heartbeat (issue 8)
+
+
+def _heartbeat(f):
+    """The ground heartbeat from the fleet's ground transport, 5 Hz (a task: cancel it to lose the ground)."""
+    from companion.ground import GroundHeartbeat
+
+    return asyncio.ensure_future(GroundHeartbeat(f.ground, f.prefix, period=0.2).run())
+
+
+def test_a_silent_ground_holds_every_agent_then_lands_it(caplog):
+    async def go():
+        cfg = make_config(ground_timeout=0.5, ground_land_after=1.0)
+        async with Fleet(cfg, ids=[1, 2]) as f:
+            beat = _heartbeat(f)
+            await f.formation()
+            beat.cancel()  # the ground station goes away
+            await f.until(lambda: all(p == "HOLD" for p in f.phases().values()), 5, "all holding")
+            assert all(d.sm.hold_causes == {"GroundLost"} for d in f.daemons.values())
+            assert all(d._flags() & wire.HealthFlag.GROUND_LOST for d in f.daemons.values())
+            await f.until(lambda: all(p in ("FAILSAFE_LAND", "LANDED", "CONNECTED") for p in f.phases().values()),
+                          10, "all landing after ground_land_after")
+    with caplog.at_level("WARNING", logger="companion"):
+        run(go())
+    assert any("no ground heartbeat" in r.getMessage() for r in caplog.records)
+
+
+def test_the_ground_back_before_the_landing_returns_a_ground_hold_to_hover_not_formation():
+    async def go():
+        cfg = make_config(ground_timeout=0.5, ground_land_after=30.0)
+        async with Fleet(cfg, ids=[1, 2]) as f:
+            beat = _heartbeat(f)
+            await f.formation()
+            beat.cancel()
+            await f.until_phase("HOLD", 5)
+            beat = _heartbeat(f)
+            try:
+                await f.until_phase("HOVER", 5)
+                assert not any(d._flags() & wire.HealthFlag.GROUND_LOST for d in f.daemons.values())
+            finally:
+                beat.cancel()
+    run(go())
+
+
+def test_a_daemon_that_never_heard_the_ground_flies_on_without_it():
+    async def go():
+        cfg = make_config(ground_timeout=0.3)
+        async with Fleet(cfg, ids=[1]) as f:
+            await f.formation()
+            await asyncio.sleep(1.0)  # more than three ground timeouts
+            assert f.phases() == {1: "FORMATION"}
+            assert not f.daemons[1]._ground_down
+    run(go())

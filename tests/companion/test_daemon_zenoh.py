@@ -98,7 +98,10 @@ def test_malformed_messages_over_zenoh_are_counted_while_the_loop_keeps_its_rate
                 rate = (d.stats.ticks - ticks0) / (time.time() - t0)
                 counts = d.drops.as_dict()
                 for reason in ("short", "nonfinite", "version", "id_mismatch", "future", "magic"):
-                    assert counts.get(reason, 0) >= 30, (reason, counts)
+                    assert counts.get(reason, 0) >= 1, (reason, counts)
+                # 40 x 6 a second on one key: most of it is rate-limited before decode, all of it counted
+                assert counts.get("rate_limited", 0) >= 1
+                assert sum(counts.values()) >= 0.9 * 40 * len(bad), counts
                 assert 18 <= rate <= 21
         finally:
             await router.close()

@@ -13,3 +13,8 @@ def test_agent_id_is_read_from_a_key():
     assert keys.agent_id("lab/mocap/4") == 4
     assert keys.agent_id("lab/cmd") is None
     assert keys.agent_id("lab/agent/x/state") is None
+
+
+def test_the_ground_heartbeat_key_carries_no_agent_id():
+    assert keys.ground("s") == "s/ground/health"
+    assert keys.agent_id(keys.ground("s")) is None

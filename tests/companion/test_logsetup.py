@@ -149,3 +149,64 @@ def test_throttle_logs_once_per_period_and_counts_what_it_held_back(caplog):
     assert sum(logged) == 1
     lines = [r.getMessage() for r in caplog.records]
     assert lines == ["bad 0", "bad 1000 (999 more like it in the previous 5 s not logged)", "other kind"]
+
+
+def _drop_lines(caplog):
+    return [r.getMessage() for r in caplog.records if r.name == "companion.test_droplog"]
+
+
+def test_drop_log_logs_the_first_drop_of_a_reason_at_once_with_its_detail(caplog):
+    from companion.logsetup import DropLog
+
+    dl = DropLog(1.0)
+    logger = logging.getLogger("companion.test_droplog")
+    with caplog.at_level("WARNING", logger="companion.test_droplog"):
+        assert dl.drop(logger, "CMD", "range", 10.0, "command dropped: %s", "range: bad slot") is True
+    assert _drop_lines(caplog) == ["command dropped: range: bad slot"]
+
+
+def test_drop_log_sums_a_flood_into_one_summary_per_period(caplog):
+    from companion.logsetup import DropLog
+
+    dl = DropLog(1.0)
+    logger = logging.getLogger("companion.test_droplog")
+    with caplog.at_level("WARNING", logger="companion.test_droplog"):
+        for i in range(3000):  # 1000 a second for 3 s, two reasons
+            t = 10.0 + i * 0.001
+            dl.drop(logger, "STATE", "implausible_jump" if i % 30 else "rate_limited", t, "first %s", i)
+    lines = _drop_lines(caplog)
+    assert lines[:2] == ["first 0", "first 1"]  # each reason's first line
+    summaries = lines[2:]
+    assert len(summaries) == 2  # at 11.0 and 12.0; what came after 12.0 waits for the next drop or flush
+    assert summaries[0] == "dropped 1000 STATE samples in the last 1.0 s: implausible_jump 967, rate_limited 33"
+    assert all(s.startswith("dropped 1000 STATE samples in the last 1.0 s: ") for s in summaries[1:])
+
+
+def test_drop_log_flush_logs_the_summary_of_a_flood_that_stopped(caplog):
+    from companion.logsetup import DropLog
+
+    dl = DropLog(1.0)
+    logger = logging.getLogger("companion.test_droplog")
+    with caplog.at_level("WARNING", logger="companion.test_droplog"):
+        for i in range(5):
+            dl.drop(logger, "STATE", "duplicate", 10.0 + 0.1 * i, "dup %d", i)
+        dl.flush(logger, 10.9)  # the window is not a period old yet
+        n_before = len(_drop_lines(caplog))
+        dl.flush(logger, 11.0)
+        dl.flush(logger, 12.0)  # nothing new
+        dl.drop(logger, "STATE", "duplicate", 13.5, "dup %d", 99)  # quiet for a period: logged at once again
+    lines = _drop_lines(caplog)
+    assert n_before == 1
+    assert lines == ["dup 0", "dropped 4 STATE samples in the last 1.0 s: duplicate 4", "dup 99"]
+
+
+def test_drop_log_force_flushes_a_young_window(caplog):
+    from companion.logsetup import DropLog
+
+    dl = DropLog(1.0)
+    logger = logging.getLogger("companion.test_droplog")
+    with caplog.at_level("WARNING", logger="companion.test_droplog"):
+        dl.drop(logger, "CMD", "magic", 10.0, "first")
+        dl.drop(logger, "CMD", "magic", 10.2, "second")
+        dl.flush(logger, 10.3, force=True)  # e.g. when the daemon closes
+    assert _drop_lines(caplog) == ["first", "dropped 1 CMD sample in the last 0.3 s: magic 1"]

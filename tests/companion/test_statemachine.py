@@ -14,10 +14,11 @@ import companion.statemachine as S
 from companion.config import SafetyConfig
 from companion.statemachine import (
     AIRBORNE, ALL_EVENTS, FAILSAFE_EVENTS, GROUND, GUARDS, TABLE, Action, Armed, CmdHold, CmdKill, CmdLand,
-    CmdStart, CmdTakeoff, Disarmed, Error, FlightStateMachine, GeofenceBreach, HoldTimeout, Landed, LinkLost,
+    CmdStart, CmdTakeoff, Disarmed, Error, FlightStateMachine, GeofenceBreach, GroundLost, GroundRecovered,
+    HoldTimeout, Landed, LinkLost,
     LinkRecovered, LoopStalled, MocapLost, MocapLostLong, MocapRecovered, OffboardRefused, Output, Phase,
-    NetworkLost, NetworkRecovered, PilotTakeover, ReachedAltitude, SeparationViolation, Shutdown, VehicleConnected,
-    VehicleLost,
+    NetworkLost, NetworkRecovered, PeerHold, PilotTakeover, ReachedAltitude, SeparationViolation, Shutdown,
+    VehicleConnected, VehicleLost,
 )
 from companion.vehicle.base import AutopilotMode
 from companion.wire import FlightMode, HealthFlag
@@ -49,6 +50,8 @@ GUARD_SETUPS: dict[tuple[str, Phase], list] = {
     ("mocap_hold", P.HOLD): _UP + [MocapLost(), GeofenceBreach("x")],
     ("network_only", P.HOLD): _UP + [CmdStart(T0 + 5.0), NetworkLost("no peer heard")],
     ("network_hold", P.HOLD): _UP + [CmdStart(T0 + 5.0), NetworkLost("no peer heard"), GeofenceBreach("x")],
+    ("ground_only", P.HOLD): _UP + [GroundLost("no ground heartbeat")],
+    ("ground_hold", P.HOLD): _UP + [GroundLost("no ground heartbeat"), GeofenceBreach("x")],
     ("link_lost", P.FAILSAFE_LAND): _UP + [LinkLost()],
     ("link_lost", P.STANDDOWN): _UP + [PilotTakeover(AutopilotMode.MANUAL), LinkLost()],
     ("pilot_flying", P.FAILSAFE_LAND): _UP + [LinkLost()],
@@ -70,6 +73,7 @@ SAMPLE = {
     GeofenceBreach: GeofenceBreach("x above max (5.2 > 5.0 m)"),
     SeparationViolation: SeparationViolation("agent 2 at 0.10 m"),
     PilotTakeover: PilotTakeover(AutopilotMode.MANUAL),
+    PeerHold: PeerHold(2, "HOLD"),
 }
 
 
@@ -645,3 +649,107 @@ def test_the_network_back_returns_a_network_hold_to_hover_not_formation():
     sm = machine_in(P.FORMATION)
     fire(sm, NetworkLost("no peer heard"))
     assert fire(sm, NetworkRecovered()).target is P.HOVER
+
+
+def test_a_peer_out_of_formation_makes_the_formation_hover_in_place_with_no_action():
+    sm = machine_in(P.FORMATION)
+    tr = fire(sm, PeerHold(2, "HOLD"))
+    assert (tr.source, tr.target, tr.actions) == (P.FORMATION, P.HOVER, [])
+    assert sm.output is Output.STREAM_HOLD and sm.epoch is None
+    assert tr.reason.startswith("PeerHold(agent=2, detail='HOLD')")
+
+
+def test_a_peer_hold_never_lands_the_hovering_agent():
+    sm = machine_in(P.FORMATION)
+    fire(sm, PeerHold(2, "HOLD"))
+    assert sm.hold_deadline is None and sm.tick(now_of(sm) + 3600.0) is None  # HOVER has no timer
+    assert fire(sm, PeerHold(3, "FAILSAFE_LAND")) is None and sm.phase is P.HOVER
+
+
+def test_after_a_peer_hold_only_a_new_start_resumes_the_formation():
+    sm = machine_in(P.FORMATION)
+    fire(sm, PeerHold(2, "HOLD"))
+    assert sm.phase is P.HOVER
+    assert fire(sm, CmdStart(T0 + 60.0)).target is P.FORMATION
+
+
+def test_a_peer_hold_changes_nothing_for_an_agent_in_its_own_hold():
+    sm = machine_in(P.HOLD)
+    causes = set(sm.hold_causes)
+    assert fire(sm, PeerHold(2, "HOLD")) is None
+    assert sm.phase is P.HOLD and sm.hold_causes == causes
+
+
+# ------------------------------------------------------------ the ground heartbeat lost
+
+
+@pytest.mark.parametrize("phase, actions", [(P.TAKEOFF, []), (P.HOVER, [Action.AUTOPILOT_HOLD]),
+                                            (P.FORMATION, [Action.AUTOPILOT_HOLD])], ids=lambda p: getattr(p, "name", ""))
+def test_a_silent_ground_holds_from_every_nominal_phase(phase, actions):
+    sm = machine_in(phase)
+    tr = fire(sm, GroundLost("no ground heartbeat"))
+    assert (tr.target, tr.actions) == (P.HOLD, actions)
+    assert sm.hold_causes == {"GroundLost"}
+
+
+def test_a_ground_hold_lands_after_ground_land_after_not_hold_before_land():
+    sm = drive(PATHS[P.FORMATION], FlightStateMachine(hold_before_land=3.0, ground_land_after=10.0))
+    t = now_of(sm)
+    sm.handle(GroundLost(), t)
+    assert sm.hold_deadline == pytest.approx(t + 10.0)
+    assert sm.tick(t + 9.9) is None and sm.phase is P.HOLD
+    tr = sm.tick(t + 10.0)
+    assert (tr.target, tr.actions) == (P.FAILSAFE_LAND, [Action.AUTOPILOT_LAND])
+
+
+def test_ground_land_after_comes_from_the_safety_config():
+    sm = FlightStateMachine.from_config(SafetyConfig(ground_land_after=7.0))
+    assert sm.ground_land_after == 7.0
+
+
+def test_a_ground_hold_with_a_geofence_breach_lands_at_the_earlier_deadline():
+    sm = drive(PATHS[P.FORMATION], FlightStateMachine(hold_before_land=3.0, ground_land_after=10.0))
+    t = now_of(sm)
+    sm.handle(GroundLost(), t)
+    sm.handle(GeofenceBreach("x above max"), t + 1.0)
+    assert sm.hold_deadline == pytest.approx(t + 4.0)
+
+
+def test_the_ground_back_returns_a_ground_hold_to_hover_not_formation():
+    sm = machine_in(P.FORMATION)
+    fire(sm, GroundLost())
+    tr = fire(sm, GroundRecovered())
+    assert (tr.target, tr.actions) == (P.HOVER, [])
+    assert sm.hold_deadline is None and sm.epoch is None
+
+
+def test_the_ground_back_keeps_a_hold_that_has_another_cause():
+    sm = machine_in(P.FORMATION)
+    fire(sm, GroundLost())
+    fire(sm, GeofenceBreach("x above max"))
+    assert fire(sm, GroundRecovered()).target is P.HOLD
+    assert sm.hold_causes == {"GeofenceBreach"}
+
+
+def test_takeoff_refused_while_the_ground_is_lost():
+    sm = machine_in(P.CONNECTED)
+    assert fire(sm, GroundLost()) is None  # nothing to do on the ground, but the fact is kept
+    assert fire(sm, CmdTakeoff(1.2)) is None and "ground station is lost" in sm.last_ignored
+    fire(sm, GroundRecovered())
+    assert fire(sm, CmdTakeoff(1.2)).target is P.TAKEOFF
+
+
+def test_the_ground_lost_sets_the_ground_lost_flag_until_it_is_back():
+    sm = machine_in(P.FORMATION)
+    assert not sm.health_flags & HealthFlag.GROUND_LOST
+    fire(sm, GroundLost())
+    assert sm.health_flags & HealthFlag.GROUND_LOST
+    fire(sm, GroundRecovered())
+    assert not sm.health_flags & HealthFlag.GROUND_LOST
+
+
+def test_constructor_validates_ground_land_after():
+    with pytest.raises(ValueError):
+        FlightStateMachine(ground_land_after=0.0)
+    with pytest.raises(ValueError):
+        FlightStateMachine(ground_land_after=math.inf)

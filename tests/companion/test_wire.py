@@ -357,7 +357,7 @@ def test_cmd_nan_arg_is_rejected():
         (34, "B", 4),  # dim
         (34, "B", 1),  # dim
         (83, "B", 200),  # mode
-        (84, "H", 0x0100),  # reserved flag bit
+        (84, "H", 0x0200),  # reserved flag bit (bit 8 is GROUND_LOST)
     ],
     ids=["pos_x", "pos_z", "vel_x", "vel_z", "k", "meas_time_zero", "send_time_negative",
          "meas_time_huge", "dim4", "dim1", "mode", "flags_reserved"],
@@ -698,7 +698,7 @@ times = st.floats(1.0, wire.TIME_LIMIT_S)
 sender_ids = st.integers(0, 0xFFFF)
 seqs = st.integers(0, 0xFFFF_FFFF)
 modes = st.sampled_from(FlightMode)
-flags = st.integers(0, 0xFF).map(HealthFlag)
+flags = st.integers(0, 0x1FF).map(HealthFlag)
 pos = st.floats(-1.0e4, 1.0e4)
 vel = st.floats(-100.0, 100.0)
 

@@ -47,10 +47,12 @@ def config(bridge: dict, **kw):
 
 
 class RecordingTransport:
-    """Stands in for ZenohTransport inside the process: keeps every publication."""
+    """Stands in for ZenohTransport inside the process: keeps every publication (the ground heartbeat
+    apart, in ``heartbeats``)."""
 
     def __init__(self) -> None:
         self.published: list[tuple[float, str, bytes]] = []
+        self.heartbeats: list[tuple[float, str, bytes]] = []
         self.stats = {"publish_errors": 0}
         self.started = self.closed = False
         self._lock = threading.Lock()
@@ -63,7 +65,7 @@ class RecordingTransport:
 
     def publish(self, key: str, payload: bytes) -> None:
         with self._lock:
-            self.published.append((time.time(), key, payload))
+            (self.heartbeats if key.endswith("/ground/health") else self.published).append((time.time(), key, payload))
 
 
 class ScriptedSource(Source):

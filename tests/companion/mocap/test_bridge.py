@@ -64,6 +64,14 @@ def test_each_pose_is_published_on_its_agents_key_as_mocap():
         assert m.position == p and m.quaternion == q
 
 
+def test_the_bridge_publishes_the_ground_heartbeat_while_poses_flow():
+    _, tr, _ = run_bridge(config({"source": "motioncapture", "type": "mock"}), both, 2.5)
+    beats = [(key, wire.decode(wire.Kind.HEALTH, data, expected_id=0)) for _, key, data in tr.heartbeats]
+    assert len(beats) >= 2  # once a second
+    assert {key for key, _ in beats} == {keys.ground("mb")}
+    assert [m.seq for _, m in beats] == list(range(len(beats)))
+
+
 def test_meas_time_is_the_capture_time_and_seq_counts_per_agent():
     captured = []
 

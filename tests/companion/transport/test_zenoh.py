@@ -525,3 +525,55 @@ def test_a_latest_subscription_coalesces_a_flood_per_key_and_keeps_the_newest():
             assert b.stats.get("coalesced", 0) >= arrived - LATEST_BACKLOG - 1
 
     run(main())
+
+
+# ------------------------------------------------------------------ message size limit in zenoh (issue 8)
+
+
+def test_build_config_caps_the_message_size_zenoh_receives():
+    from companion.transport.zenoh_transport import MAX_PAYLOAD, RX_MAX_MESSAGE_SIZE
+
+    conf = build_config(TransportConfig())
+    assert json.loads(conf.get_json("transport/link/rx/max_message_size")) == RX_MAX_MESSAGE_SIZE == 2 * MAX_PAYLOAD
+    wide = build_config(TransportConfig(zenoh={"transport/link/rx/max_message_size": 1 << 20}))
+    assert json.loads(wide.get_json("transport/link/rx/max_message_size")) == 1 << 20  # the passthrough wins
+
+
+def test_the_router_config_caps_the_message_size_it_receives():
+    from companion.transport.router import build_router_config
+    from companion.transport.zenoh_transport import RX_MAX_MESSAGE_SIZE
+
+    conf = build_router_config([ep(free_port())])
+    assert json.loads(conf.get_json("transport/link/rx/max_message_size")) == RX_MAX_MESSAGE_SIZE
+
+
+def test_zenoh_drops_a_1_mb_message_and_the_link_keeps_delivering_normal_ones():
+    """Over the network (shared memory off, as between two drones: on one host zenoh hands large payloads over
+    in shared memory, where the limit does not apply) zenoh drops the 1 MB message itself, at defragmentation,
+    and keeps the link: our own MAX_PAYLOAD check never sees it."""
+    no_shm = {"transport/shared_memory/enabled": False}
+    port = free_port()
+    ca = TransportConfig(mode="peer", listen=[ep(port)], zenoh=no_shm)
+    cb = TransportConfig(mode="peer", listen=[ep(free_port())], connect=[ep(port)], zenoh=no_shm)
+
+    async def main():
+        a, b = ZenohTransport(ca), ZenohTransport(cb)
+        await a.start()
+        await b.start()
+        try:
+            got: list[bytes] = []
+            b.subscribe(keys.state(PREFIX, 1), lambda k, p, t: got.append(p))
+            key = keys.state(PREFIX, 1)
+            assert await eventually(lambda: b"before" in got, tick=lambda: a.publish(key, b"before"), step=0.05)
+            for _ in range(3):
+                a.publish(key, b"x" * 1_000_000)
+            assert await eventually(lambda: b"after" in got, tick=lambda: a.publish(key, b"after"), step=0.05)
+            await asyncio.sleep(0.3)  # anything still on the way
+            assert {len(p) for p in got} <= {len(b"before"), len(b"after")}
+            assert b.stats.get("dropped_oversize", 0) == 0  # zenoh dropped it, not our callback
+            assert a.stats["publish_errors"] == 0
+        finally:
+            await a.close()
+            await b.close()
+
+    run(main())

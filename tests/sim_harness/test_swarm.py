@@ -1,0 +1,102 @@
+"""The multi-process harness with two routers: losing one (SIGKILL, or hung by SIGSTOP) while a small swarm flies."""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import time
+
+import pytest
+
+from companion import keys, wire
+from companion.record import read_record
+from sim_harness.swarm import Swarm, daemon_log_facts, subset, to_formation
+from tests.companion.daemon_harness import make_config
+
+
+def run(coro, timeout=120):
+    return asyncio.run(asyncio.wait_for(coro, timeout))
+
+
+@pytest.fixture
+def two_router_swarm(tmp_path):
+    made = []
+
+    def make(n=2, **kw):
+        s = Swarm(subset(make_config(), n), tmp_path / f"swarm{len(made)}", tls=False, routers=2, **kw)
+        made.append(s)
+        return s
+    yield make
+    for s in made:
+        s.close()
+
+
+class Listener:
+    """What a peer of the swarm hears: each agent's STATE samples (k) and their arrival times, stamped in zenoh's
+    callback thread (a session like a daemon's: the transport section of the swarm's config, as the ground)."""
+
+    def __init__(self, swarm: Swarm):
+        from companion.ctl import _transport
+
+        self.prefix = swarm.cfg.transport.key_prefix or swarm.cfg.swarm
+        self.transport = _transport(swarm.load(), None)
+        self.arrivals: dict[int, list[tuple[float, int]]] = {}
+
+    def on_state(self, key, payload, recv):
+        msg, _ = wire.safe_decode(wire.Kind.STATE, payload, expected_id=keys.agent_id(key))
+        if msg is not None:
+            self.arrivals.setdefault(msg.sender, []).append((recv, msg.k))
+
+    def gaps(self, t0: float, t1: float) -> dict:
+        """Per agent, the longest time between two arrivals (ms) and the samples missing, from t0 to t1."""
+        out = {}
+        for j, arr in self.arrivals.items():
+            inside = [(t, k) for t, k in arr if t0 <= t < t1]
+            ks = {k for _, k in inside}
+            ts = [t for t, _ in inside]
+            out[j] = {"gap_ms": max((b - a) * 1e3 for a, b in zip(ts, ts[1:])),
+                      "missing": (max(ks) - min(ks) + 1 - len(ks)), "samples": len(ks)}
+        return out
+
+
+def fly_through_a_router_kill(swarm: Swarm, victim: int, sig=signal.SIGKILL, before: float = 3.0,
+                              after: float = 4.0):
+    """Formation, ``before`` s of it, router ``victim`` killed (``sig``: SIGKILL, or SIGSTOP: hung), ``after`` s
+    more, then SIGTERM (the agents land and exit). Returns the time of the kill and what a listening peer heard."""
+    swarm.start()
+    listener = Listener(swarm)
+
+    async def go() -> float:
+        await to_formation(swarm, lead=1.0)
+        async with listener.transport:
+            listener.transport.subscribe(keys.all_states(listener.prefix), listener.on_state)
+            await asyncio.sleep(before)
+            t_kill = time.time()
+            swarm.kill_router(victim, sig)
+            await asyncio.sleep(after)
+        return t_kill
+    t_kill = run(go())
+    swarm.signal_all(signal.SIGTERM)
+    assert swarm.wait_exit(30) == {i: 0 for i in swarm.agents}
+    return t_kill, listener
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGSTOP], ids=["killed", "hung"])
+def test_losing_a_router_leaves_peer_daemons_hearing_each_other(two_router_swarm, sig):
+    s = two_router_swarm()
+    t_kill, listener = fly_through_a_router_kill(s, victim=0, sig=sig)  # the first router in every connect list
+    for i in s.agents:
+        transitions = daemon_log_facts(s.out / f"agent{i}.log")["transitions"]
+        assert [t.split(":")[0] for t in transitions[-3:]] == ["FORMATION -> LANDING", "LANDING -> LANDED",
+                                                              "LANDED -> CONNECTED"], transitions
+        assert not [t for t in transitions if "HOLD" in t or "Network" in t], transitions
+        log = (s.out / f"agent{i}.log").read_text()
+        assert "lost: nothing heard for" not in log and "the network or the router is down" not in log
+    for rec in (read_record(p) for p in s.records()):  # every formation tick steered by its in-neighbours
+        after = [tk for tk in rec.ticks if tk.get("mode") == "FORMATION" and tk["t"] > t_kill]
+        assert len(after) > 40
+        assert all(nb["used"] for tk in after for nb in tk.get("neighbours") or ()), "an edge went stale"
+    heard = listener.gaps(t_kill, t_kill + 3.0)
+    assert set(heard) == set(s.agents)
+    for j, g in heard.items():
+        assert g["gap_ms"] < s.cfg.safety.neighbour_timeout * 1e3, (j, g)
