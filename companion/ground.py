@@ -42,15 +42,17 @@ class GroundHeartbeat:
         self.transport, self.key, self.period, self.clock = transport, keys.ground(prefix), period, clock
         self.seq = 0
         self.last = -float("inf")
+        self._lock = threading.Lock()  # tick() may be called from several threads (the mocap bridge's)
 
     def beat(self) -> None:
-        now = self.clock()
-        self.transport.publish(self.key, heartbeat_message(self.seq, now))
-        self.seq = (self.seq + 1) & 0xFFFFFFFF
-        self.last = now
+        with self._lock:
+            now = self.clock()
+            self.transport.publish(self.key, heartbeat_message(self.seq, now))
+            self.seq = (self.seq + 1) & 0xFFFFFFFF
+            self.last = now
 
     def tick(self) -> bool:
-        """Publish if a period has passed since the last one; True if it did."""
+        """Publish if a period has passed since the last one; True if it did. Thread-safe."""
         if self.clock() - self.last >= self.period:
             self.beat()
             return True

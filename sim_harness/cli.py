@@ -196,7 +196,7 @@ def cmd_sitl(args) -> int:
     for r in range(args.runs):
         out = Path(args.out) / f"run{r + 1}" if args.runs > 1 else Path(args.out)
         s = sitl.run(cfg, out, args.duration, px4=str(build_dir), hover=args.hover,
-                     make_figures=not args.no_figures, params=params)
+                     make_figures=not args.no_figures, params=params, tls=not args.no_tls)
         results.append(s)
         df = s.get("Df", {})
         wander = s.get("hover_wander_rms_m", {})
@@ -284,6 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="a PX4 parameter for every instance, over the harness's mocap set (repeatable)")
     st.add_argument("--no-figures", action="store_true")
+    st.add_argument("--no-tls", action="store_true", help="plain tcp, no access control, unsigned commands")
     st.set_defaults(func=cmd_sitl)
     ft = sub.add_parser("fit", help="fit the realistic plant to flight records (.mcap) and print its parameters")
     ft.add_argument("records", nargs="+", metavar="RECORD")

@@ -238,6 +238,9 @@ class Bridge(Sink):
         self.stats.frames += 1
 
     def on_pose(self, agent: int, t: float, position, quaternion) -> None:
+        # the heartbeat from the source thread as well: a stalled asyncio loop here (seen for 3 s on a loaded SITL
+        # machine while the poses kept flowing) must not look like a lost ground to every daemon
+        self.heartbeat.tick()
         st = self.stats.bodies.get(agent)
         if st is None:
             return
