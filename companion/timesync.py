@@ -25,7 +25,8 @@ round trip (the reply had queued for most of it). Hence:
 * a warning (logger ``companion.timesync``) is logged only when the offset is
   outside the estimate's own uncertainty, ``|offset| > warn_offset + delay / 2``
   (an offset that a one-sided delay could explain is no evidence of skew), once
-  per peer until it comes back (then an info line).
+  per peer, then again every ``REWARN_S`` (30 s) while it lasts, until it comes
+  back (then an info line).
 
 Malformed, mismatched or late replies are counted in ``stats`` and ignored;
 nothing here raises on bad input.
@@ -46,6 +47,7 @@ from companion.transport.base import Transport, TransportError
 __all__ = ["ClockSync", "Sample"]
 
 _log = logging.getLogger("companion.timesync")
+REWARN_S = 30.0  # s: a peer's clock still off is warned about again this often
 
 
 @dataclass(frozen=True)
@@ -85,7 +87,7 @@ class ClockSync:
         self.log = logger or _log
         self._seq = wire.SeqCounter()
         self._samples: dict[int, deque[Sample]] = {}
-        self._warned: set[int] = set()
+        self._warned: dict[int, float] = {}  # peer -> monotonic time of the last warning about its offset
         self._rejected_run: dict[int, int] = {}  # consecutive rejected samples per peer
         self.stats: dict[str, int] = {"polls": 0, "replies": 0, "no_reply": 0, "malformed": 0,
                                       "rejected": 0, "errors": 0, "served": 0, "bad_requests": 0}
@@ -214,12 +216,14 @@ class ClockSync:
         q.append(s)
         est = min(q, key=lambda x: x.delay)
         if abs(est.offset) > self.warn_offset + self.uncertainty(est):  # not explained by the round trip
-            if peer not in self._warned:
-                self._warned.add(peer)
-                self.log.warning("clock of agent %s is off by %+.1f ms (bound %.1f ms, round trip %.2f ms)",
-                                 peer, est.offset * 1e3, self.warn_offset * 1e3, est.delay * 1e3)
+            last = self._warned.get(peer)
+            if last is None or s.taken - last >= REWARN_S:  # once, then again every REWARN_S while it lasts
+                self._warned[peer] = s.taken
+                self.log.warning("clock of agent %s is off by %+.1f ms (bound %.1f ms, round trip %.2f ms)%s",
+                                 peer, est.offset * 1e3, self.warn_offset * 1e3, est.delay * 1e3,
+                                 "" if last is None else f", still, {s.taken - last:.0f} s after the last warning")
         elif peer in self._warned:
-            self._warned.discard(peer)
+            del self._warned[peer]
             self.log.info("clock of agent %s back within %.1f ms (%+.2f ms)",
                           peer, self.warn_offset * 1e3, est.offset * 1e3)
 

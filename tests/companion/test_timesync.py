@@ -354,3 +354,14 @@ def test_rejected_samples_never_displace_the_estimate():
 def test_max_round_trip_must_be_positive():
     with pytest.raises(ValueError, match="max_round_trip"):
         ClockSync(max_round_trip=0.0)
+
+
+def test_a_clock_that_stays_off_is_warned_about_again_every_30_s(caplog):
+    from companion.timesync import REWARN_S, Sample
+
+    caplog.set_level(logging.INFO, logger="companion.timesync")
+    client = ClockSync(warn_offset=0.01, window=1)
+    for t in (0.0, 10.0, REWARN_S + 1.0, REWARN_S + 2.0):
+        client._record(1, Sample(0.3, 0.002, t))
+    w = warnings_for(caplog, 1)
+    assert len(w) == 2 and "still" in w[1].getMessage()
