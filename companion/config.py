@@ -583,8 +583,8 @@ def _check_security(cfg: SwarmConfig) -> list[tuple[tuple, str]]:
                 errs.append((("transport", key, m), f"{ep!r}: security.enabled needs tls/ endpoints (e.g. "
                                                      f"{'tls/' + str(ep).split('/', 1)[-1]})"))
     if tc.mode == "peer" and not tc.listen:
-        errs.append((("transport", "listen"), "security.enabled in peer mode needs explicit tls/ listen endpoints "
-                                              "(zenoh's default listener is plain tcp); or use mode: client"))
+        errs.append((("security", "enabled"), "needs explicit tls/ transport.listen endpoints in peer mode (zenoh's "
+                                              "default listener is plain tcp), or transport.mode: client"))
     return errs
 
 

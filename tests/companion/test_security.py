@@ -378,3 +378,9 @@ def test_keys_init_on_the_command_line_writes_the_keys_beside_the_config(tmp_pat
     again = subprocess.run([sys.executable, "-m", "companion.cli", "keys", "init", "--config",
                             str(tmp_path / "swarm.yaml")], capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "never overwritten" in again.stderr and "Traceback" not in again.stderr
+
+
+def test_security_in_peer_mode_without_listen_endpoints_points_at_security_enabled():
+    text = (EXAMPLES / "paper_section4.yaml").read_text() + "\nsecurity:\n  enabled: true\n"
+    with pytest.raises(ConfigError, match=r"security\.enabled: needs explicit tls/ transport\.listen"):
+        parse_config_text(text)
