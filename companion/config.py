@@ -422,9 +422,24 @@ class MocapConfig(Strict):
 
 
 class LoggingConfig(Strict):
+    """Log level and the flight records (docs/record.md, *Disk space*). The caps are enforced when a daemon
+    starts a new record: it deletes this swarm's oldest records in record_dir (never one written in the
+    last record_keep_active seconds), and logs each file it deletes."""
+
     level: Literal["debug", "info", "warning", "error"] = "info"
     record: bool = True
     record_dir: str = "records"
+    record_max_total_mb: Positive | None = Field(
+        2048.0, description="MB (10^6 bytes): the most this swarm's records in record_dir may take before a new "
+                            "one starts (the new flight's record comes on top); null: no size cap")
+    record_max_age_days: Positive | None = Field(
+        None, description="days: records last written longer ago are deleted when a new one starts; null: no age cap")
+    record_min_free_mb: NonNeg = Field(
+        256.0, description="MB: before a new record starts, the oldest records are deleted until the file system "
+                           "of record_dir has this much free space (or none of this swarm's are left); 0: off")
+    record_keep_active: NonNeg = Field(
+        60.0, description="s: a record written to within this time is never deleted (another daemon on this "
+                          "machine may be writing it)")
 
 
 class ControlConfig(Strict):

@@ -187,7 +187,6 @@ class Daemon:
         self._arrived = asyncio.Event()
         self._pending: list[tuple[object, str]] = []  # (event, detail) raised outside the tick
         self._tasks: set[asyncio.Task] = set()
-        self._offboard = False  # we put the autopilot in OFFBOARD and believe it still is
         self._exit = asyncio.Event()
         self._last_health = 0.0
         self._last_u = np.zeros(self.dim)
@@ -236,14 +235,12 @@ class Daemon:
         if self.mocap is None:
             from .mocap.sources import SimMocap, VehicleMocap, ZenohMocap
 
-            if cfg.mocap.driver == "sim" and hasattr(self.vehicle, "measure"):
-                self.mocap = SimMocap(self.vehicle, clock=self.now)
+            if cfg.mocap.driver == "sim" and self.vehicle.simulates_mocap:
+                self.mocap = SimMocap(self.vehicle, clock=self.now, latency=self.vehicle.measure_latency)
             elif cfg.mocap.driver in ("sim", "vehicle"):  # sim with a simulated PX4 (SITL, stand-in): its estimate
                 self.mocap = VehicleMocap(self.vehicle, agent.vehicle.origin, clock=self.now)
             else:
-                forward = getattr(self.vehicle, "forward_mocap", None)
-                if cfg.vehicle.mocap_forward == "none":
-                    forward = None
+                forward = None if cfg.vehicle.mocap_forward == "none" else self.vehicle.forward_mocap
 
                 def on_pose(pose, forward=forward) -> None:
                     # every pose, at the mocap rate, into the velocity fit (the tick only sees the newest)
@@ -266,18 +263,16 @@ class Daemon:
                               max_round_trip=cfg.safety.clock_max_round_trip)
         self.sync.serve()
         self._spawn(self.sync.run([a.id for a in cfg.agents if a.id != self.id], period=2.0))
-        if hasattr(self.vehicle, "pilot_takeover"):  # the sim vehicle: accept simulated faults
+        if self.vehicle.faults or self.mocap.faults:  # a simulated vehicle: accept simulated faults
             self.transport.subscribe(keys.sim_fault(self.prefix, self.id), self._on_sim_fault)
         self.watchdog = Watchdog(self.vehicle, cfg.safety.watchdog_timeout)
         self.watchdog.start()
-        preflight = getattr(self.vehicle, "preflight", None)
-        if preflight is not None:  # report what matters on the autopilot (parameters are read, never written)
-            try:
-                for name, ok, detail in await preflight():
-                    (log.info if ok else log.warning)("preflight %s: %s", name, detail)
-                    self._event("preflight", f"{'ok' if ok else 'CHECK'} {name}: {detail}")
-            except Exception as exc:  # a failed check is reported, not fatal
-                log.warning("preflight check failed: %s", exc)
+        try:  # report what matters on the autopilot (parameters are read, never written)
+            for name, ok, detail in await self.vehicle.preflight():
+                (log.info if ok else log.warning)("preflight %s: %s", name, detail)
+                self._event("preflight", f"{'ok' if ok else 'CHECK'} {name}: {detail}")
+        except Exception as exc:  # a failed check is reported, not fatal
+            log.warning("preflight check failed: %s", exc)
 
     def _ground_level(self) -> float:
         """The height measured on the ground before take-off (0 if unknown or implausible,
@@ -428,11 +423,8 @@ class Daemon:
         """Simulator only: inject a fault into the sim vehicle / mocap (tests, the harness)."""
         fault = payload.decode("utf-8", "replace").strip()
         hooks = {
-            "mocap_off": getattr(self.mocap, "stop", None),
-            "mocap_on": getattr(self.mocap, "resume", None),
-            "pilot_takeover": self.vehicle.pilot_takeover,
-            "link_loss": getattr(self.vehicle, "lose_link", None),
-            "link_restore": getattr(self.vehicle, "restore_link", None),
+            **self.mocap.faults,  # mocap_off, mocap_on
+            **self.vehicle.faults,  # pilot_takeover, link_loss, link_restore
             "stall": lambda: time.sleep(1.0),  # blocks the loop thread: the watchdog must act
         }
         hook = hooks.get(fault)
@@ -510,24 +502,21 @@ class Daemon:
             try:
                 if action == S.Action.ARM:
                     await v.arm()
-                elif action == S.Action.TAKEOFF:
+                elif action == S.Action.AUTOPILOT_TAKEOFF:
                     await v.takeoff(self.altitude)
                 elif action == S.Action.START_OFFBOARD:
                     await self._start_offboard()
-                elif action == S.Action.HOLD:
-                    self._offboard = False
+                elif action == S.Action.AUTOPILOT_HOLD:
                     await v.hold()
-                elif action == S.Action.LAND:
-                    self._offboard = False
+                elif action == S.Action.AUTOPILOT_LAND:
                     await v.land()
                 elif action == S.Action.STOP_OFFBOARD:
                     # stop streaming only (the driver switches no mode: that would fight a pilot)
-                    self._offboard = False
                     await v.stop_offboard()
                 elif action == S.Action.KILL:
-                    self._offboard = False
                     await v.kill()
-                if action in (S.Action.TAKEOFF, S.Action.START_OFFBOARD, S.Action.HOLD, S.Action.LAND):
+                if action in (S.Action.AUTOPILOT_TAKEOFF, S.Action.START_OFFBOARD, S.Action.AUTOPILOT_HOLD,
+                              S.Action.AUTOPILOT_LAND):
                     # the takeover check counts from when the vehicle accepted the mode, not when we asked
                     self.sm.command_accepted(self.now())
             except VehicleError as exc:
@@ -544,7 +533,6 @@ class Daemon:
         for attempt in range(self.cfg.vehicle.offboard_retries + 1):
             try:
                 await self.vehicle.start_offboard()
-                self._offboard = True
                 return
             except VehicleError as exc:
                 last = exc
@@ -582,10 +570,8 @@ class Daemon:
             self._fire(S.VehicleConnected())
             if vs.armed and vs.in_air:
                 # (re)started with the vehicle flying, e.g. systemd restarted us: take it over in a hold,
-                # from which the ground can land it or start the formation again
-                self.sm.phase = S.Phase.HOLD
-                self._apply(S.Transition(S.Phase.CONNECTED, S.Phase.HOLD, "the vehicle is already in the air",
-                                         [S.Action.HOLD]))
+                # from which the ground can land it
+                self._fire(S.ConnectedInAir(), "the vehicle is already in the air")
         elif self.sm.link_lost:
             self._fire(S.LinkRecovered(vs.mode.value))
         if vs.connected:
@@ -602,7 +588,6 @@ class Daemon:
             if vs.armed and self.sm.takeover_suspected(vs.mode, now, settle=TAKEOVER_SETTLE):
                 self._takeover_ticks += 1
                 if self._takeover_ticks >= 2:
-                    self._offboard = False
                     self._fire(S.PilotTakeover(vs.mode.value), f"autopilot mode is {vs.mode.value}")
             else:
                 self._takeover_ticks = 0
@@ -645,7 +630,7 @@ class Daemon:
         mode = self.sm.phase.flight_mode
         if fresh:
             self._publish_state(k, pose.meas_time, p3, v3, mode)
-        out = self.sm.phase.output
+        out = self.sm.output
         setpoint = None
         tick_info: dict = {}
         if out == S.Output.STREAM_FORMATION and fresh and self.k0 is not None and k >= self.k0:
@@ -819,12 +804,10 @@ class Daemon:
             self._event("state_not_sent", str(exc))
 
     def _flags(self) -> wire.HealthFlag:
-        """HEALTH/STATE flags: the state machine's (mocap, link, geofence hold) and the daemon's own."""
-        f = wire.HealthFlag(int(self.sm.health_flags))
-        if self.mocap_watch.status_now != MocapStatus.OK:
+        """HEALTH/STATE flags: the state machine's (mocap, link, geofence hold, ground) and the daemon's own."""
+        f = self.sm.health_flags
+        if self.mocap_watch.status_now != MocapStatus.OK:  # also before the state machine heard of mocap at all
             f |= wire.HealthFlag.MOCAP_STALE
-        if self.sm.link_lost:
-            f |= wire.HealthFlag.PX4_LINK_LOST
         if self._lost:
             f |= wire.HealthFlag.NEIGHBOUR_LOST
         if self.stats.missed > self._missed_reported:
@@ -1020,7 +1003,7 @@ def run_daemon(cfg: SwarmConfig, agent_id: int, **kwargs) -> int:
     if recorder is None and cfg.logging.record:
         from pathlib import Path
 
-        from .record import FlightRecorder, record_path
+        from .record import FlightRecorder, prune_records, record_path
 
         record_dir = Path(cfg.logging.record_dir)
         try:
@@ -1028,6 +1011,10 @@ def run_daemon(cfg: SwarmConfig, agent_id: int, **kwargs) -> int:
         except OSError as exc:  # fly without a record rather than not at all; say so loudly
             logging.getLogger("companion").error("cannot create record_dir %s: %s", record_dir, exc)
         path = record_path(record_dir, cfg.swarm, agent_id, time.time())
+        lc = cfg.logging  # records that cannot fill the disk: delete this swarm's oldest first (docs/record.md)
+        prune_records(record_dir, cfg.swarm, keep=[path], max_total_mb=lc.record_max_total_mb,
+                      max_age_days=lc.record_max_age_days, min_free_mb=lc.record_min_free_mb,
+                      keep_active=lc.record_keep_active)
         recorder = FlightRecorder(path, agent_id=agent_id, swarm=cfg.swarm, T=cfg.T, axes=cfg.axes, metadata={},
                                   config_text=config_text)
     forced = kwargs.pop("forced", None) or []

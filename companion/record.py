@@ -54,7 +54,7 @@ from . import __version__
 
 __all__ = [
     "CHANNELS", "EVENT_TOPIC", "FORMAT", "HEALTH_TOPIC", "TICK_TOPIC",
-    "FlightRecorder", "Record", "RecordError", "read_record", "record_path",
+    "FlightRecorder", "Record", "RecordError", "prune_records", "read_record", "record_path",
 ]
 
 log = logging.getLogger("companion.record")
@@ -243,8 +243,97 @@ def record_path(record_dir: str | os.PathLike, swarm: str, agent_id: int, now: f
     else:
         dt = datetime.fromtimestamp(float(now), UTC)
     stamp = dt.strftime("%Y%m%dT%H%M%S") + f".{dt.microsecond // 1000:03d}Z"
-    name = re.sub(r"[^A-Za-z0-9_-]", "_", str(swarm)) or "swarm"
-    return Path(record_dir) / f"{name}-agent{int(agent_id)}-{stamp}.mcap"
+    return Path(record_dir) / f"{_file_swarm(swarm)}-agent{int(agent_id)}-{stamp}.mcap"
+
+
+def _file_swarm(swarm: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_-]", "_", str(swarm)) or "swarm"
+
+
+# --------------------------------------------------------------------------- disk space
+
+def _free_bytes(path: str | os.PathLike) -> int | None:
+    try:
+        st = os.statvfs(path)
+    except OSError:
+        return None
+    return st.f_bavail * st.f_frsize
+
+
+def prune_records(record_dir: str | os.PathLike, swarm: str, *, max_total_mb: float | None = None,
+                  max_age_days: float | None = None, min_free_mb: float = 0.0, keep=(),
+                  keep_active: float = 60.0, now: float | None = None) -> list[Path]:
+    """Delete this swarm's oldest records in ``record_dir`` (oldest created first, by the UTC time in
+    the name) until they take at most ``max_total_mb`` (MB, 10^6 bytes), none was last written more
+    than ``max_age_days`` ago, and the file system has ``min_free_mb`` free. Called before a new record
+    starts (``logging.record_max_total_mb`` etc., docs/record.md). Only files named as ``record_path``
+    names them for this swarm are considered; the paths in ``keep`` and any record written to within
+    ``keep_active`` seconds (another daemon may be writing it) are never deleted. Each deletion is
+    logged; caps that cannot be met are warned about. Returns the deleted paths; never raises OSError."""
+    now = time.time() if now is None else float(now)
+    record_dir = Path(record_dir)
+    pattern = re.compile(re.escape(_file_swarm(swarm)) + r"-agent\d+-(\d{8}T\d{6}\.\d{3}Z)\.mcap")
+    kept = {os.path.abspath(p) for p in ([keep] if isinstance(keep, (str, os.PathLike)) else keep)}
+    found = []
+    try:
+        with os.scandir(record_dir) as it:
+            for entry in it:
+                m = pattern.fullmatch(entry.name)
+                if m is None:
+                    continue
+                try:
+                    if not entry.is_file(follow_symlinks=False):
+                        continue
+                    st = entry.stat(follow_symlinks=False)
+                except OSError:
+                    continue
+                found.append((m.group(1), entry.name, Path(entry.path), st.st_size, st.st_mtime))
+    except OSError as exc:
+        log.warning("cannot list %s to delete old flight records: %s", record_dir, exc)
+        return []
+    found.sort()
+    total = sum(f[3] for f in found)
+    cap = None if max_total_mb is None else float(max_total_mb) * 1e6
+    min_free = float(min_free_mb or 0.0) * 1e6
+    deleted: list[Path] = []
+    for _, _, path, size, mtime in found:
+        if os.path.abspath(path) in kept or now - mtime < keep_active:
+            continue
+        why = []
+        if cap is not None and total > cap:
+            why.append(f"this swarm's records take {total / 1e6:.1f} MB > record_max_total_mb {max_total_mb:g}")
+        if max_age_days is not None and now - mtime > float(max_age_days) * 86400.0:
+            why.append(f"last written {(now - mtime) / 86400.0:.1f} days ago > record_max_age_days {max_age_days:g}")
+        if min_free > 0:
+            free = _free_bytes(record_dir)
+            if free is not None and free < min_free:
+                why.append(f"{free / 1e6:.1f} MB free < record_min_free_mb {min_free_mb:g}")
+        if not why:
+            continue
+        try:
+            path.unlink()
+        except FileNotFoundError:
+            total -= size
+            continue
+        except OSError as exc:
+            log.warning("cannot delete old flight record %s: %s", path, exc)
+            continue
+        total -= size
+        deleted.append(path)
+        log.info("deleted old flight record %s (%.1f MB): %s", path, size / 1e6, "; ".join(why))
+    if deleted:
+        log.info("deleted %d old flight record(s) of swarm %s in %s; %d left, %.1f MB",
+                 len(deleted), swarm, record_dir, len(found) - len(deleted), total / 1e6)
+    if cap is not None and total > cap:
+        log.warning("this swarm's flight records in %s still take %.1f MB > record_max_total_mb %g "
+                    "(the rest are kept or in use)", record_dir, total / 1e6, max_total_mb)
+    if min_free > 0:
+        free = _free_bytes(record_dir)
+        if free is not None and free < min_free:
+            log.warning("only %.1f MB free for flight records in %s (record_min_free_mb %g) and no old record of "
+                        "swarm %s left to delete: if the disk fills, recording stops and the flight goes on",
+                        free / 1e6, record_dir, min_free_mb, swarm)
+    return deleted
 
 
 # --------------------------------------------------------------------------- writer

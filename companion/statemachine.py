@@ -27,12 +27,12 @@ what lets START_OFFBOARD succeed.
 Actions (one-shot, per transition, run in order)
 ------------------------------------------------
 ``ARM``                ``vehicle.arm()``
-``AUTOPILOT_TAKEOFF``  ``vehicle.takeoff(altitude)`` (alias ``TAKEOFF``)
+``AUTOPILOT_TAKEOFF``  ``vehicle.takeoff(altitude)``
 ``START_OFFBOARD``     ``vehicle.start_offboard()``. On refusal, send
                        ``OffboardRefused``.
-``AUTOPILOT_HOLD``     ``vehicle.hold()`` (alias ``HOLD``)
-``AUTOPILOT_LAND``     ``vehicle.land()`` (alias ``LAND``)
-``STOP_OFFBOARD``      ``vehicle.stop_offboard()`` (alias ``STOP``). This
+``AUTOPILOT_HOLD``     ``vehicle.hold()``
+``AUTOPILOT_LAND``     ``vehicle.land()``
+``STOP_OFFBOARD``      ``vehicle.stop_offboard()``. This
                        stops the stream and must not change the autopilot
                        mode. MAVSDK's ``Offboard.stop()`` switches PX4 to
                        Hold, which in STANDDOWN would fight the pilot.
@@ -59,6 +59,7 @@ STANDDOWN; AIRBORNE = FLYING + STANDDOWN; ALL. The table is the output of
     CONNECTED                      CmdTakeoff                     [takeoff_ok]   -> TAKEOFF       ARM AUTOPILOT_TAKEOFF
     ARMED                          CmdTakeoff                     [takeoff_ok]   -> TAKEOFF       AUTOPILOT_TAKEOFF
     ARMED                          Disarmed                                      -> CONNECTED     -
+    CONNECTED                      ConnectedInAir                                -> HOLD          AUTOPILOT_HOLD
     TAKEOFF                        ReachedAltitude                [hover_offboard] -> HOVER         START_OFFBOARD
     TAKEOFF                        ReachedAltitude                               -> HOVER         -
     HOVER                          CmdStart                       [start_ok]     -> FORMATION     START_OFFBOARD
@@ -206,6 +207,10 @@ Design choices
   - Disarmed in the air -> CONNECTED.
   - CmdLand is also honoured in TAKEOFF and HOLD.
   - VehicleLost on the ground -> BOOT.
+  - ConnectedInAir: the daemon (re)started with the vehicle already armed
+    and in the air (e.g. systemd restarted it in flight). Right after
+    VehicleConnected it takes the vehicle over in the autopilot's hold, with
+    no hold cause and so no timer: the ground lands it.
   - OffboardRefused is also honoured in FORMATION: the daemon may change the
     phase before ``start_offboard`` answers.
   - GeofenceBreach, SeparationViolation and LoopStalled hold from every
@@ -242,6 +247,7 @@ __all__ = [
     "CmdLand",
     "CmdStart",
     "CmdTakeoff",
+    "ConnectedInAir",
     "Disarmed",
     "Error",
     "Event",
@@ -308,8 +314,6 @@ class Output(enum.Enum):
 class Action(enum.Enum):
     """One-shot vehicle commands carried by a transition (run in order).
 
-    ``TAKEOFF``, ``HOLD``, ``LAND`` and ``STOP`` are aliases of the
-    ``AUTOPILOT_*`` / ``STOP_OFFBOARD`` members (the same objects).
     """
 
     ARM = "arm"  # vehicle.arm()
@@ -319,10 +323,6 @@ class Action(enum.Enum):
     AUTOPILOT_LAND = "land"  # vehicle.land()
     STOP_OFFBOARD = "stop_offboard"  # vehicle.stop_offboard(): stop streaming, change no mode
     KILL = "kill"  # vehicle.kill()
-    TAKEOFF = "takeoff"
-    HOLD = "hold"
-    LAND = "land"
-    STOP = "stop_offboard"
 
 
 class Phase(enum.Enum):
@@ -345,11 +345,6 @@ class Phase(enum.Enum):
 
     @property
     def command(self) -> Output:
-        return _COMMAND[self]
-
-    @property
-    def output(self) -> Output:
-        """Alias of :attr:`command`."""
         return _COMMAND[self]
 
     @property
@@ -433,6 +428,12 @@ class Event:
 @dataclass(frozen=True)
 class VehicleConnected(Event):
     mode: AutopilotMode | None = None  # the autopilot mode on (re)connection, if known
+
+
+@dataclass(frozen=True)
+class ConnectedInAir(Event):
+    """Right after VehicleConnected, the vehicle is already armed and in the air (the daemon restarted in
+    flight): take it over in the autopilot's hold."""
 
 
 @dataclass(frozen=True)
@@ -590,7 +591,7 @@ ALL_EVENTS: Final[tuple[type[Event], ...]] = (
     CmdKill, CmdHold, Landed, MocapLost, MocapRecovered, MocapLostLong, GeofenceBreach, HoldTimeout,
     PilotTakeover, LinkLost, LinkRecovered, LoopStalled, Shutdown, Error, OffboardRefused,
     SeparationViolation, NetworkLost, NetworkRecovered, PeerHold,
-    GroundLost, GroundRecovered,
+    GroundLost, GroundRecovered, ConnectedInAir,
 )
 
 #: Honoured (never ignored) in every airborne phase.
@@ -640,6 +641,8 @@ TABLE: Final[tuple[Rule, ...]] = (
     _rule(P.CONNECTED, CmdTakeoff, P.TAKEOFF, A.ARM, A.AUTOPILOT_TAKEOFF, guard="takeoff_ok"),
     _rule(P.ARMED, CmdTakeoff, P.TAKEOFF, A.AUTOPILOT_TAKEOFF, guard="takeoff_ok"),
     _rule(P.ARMED, Disarmed, P.CONNECTED),
+    # (re)started with the vehicle flying: hold, from which the ground can land it
+    _rule(P.CONNECTED, ConnectedInAir, P.HOLD, A.AUTOPILOT_HOLD),
     _rule(P.TAKEOFF, ReachedAltitude, P.HOVER, A.START_OFFBOARD, guard="hover_offboard"),
     _rule(P.TAKEOFF, ReachedAltitude, P.HOVER),
     _rule(P.HOVER, CmdStart, P.FORMATION, A.START_OFFBOARD, guard="start_ok"),
@@ -748,14 +751,6 @@ class Transition:
     actions: list[Action] = field(default_factory=list)
     event: Event | None = None
     time: float = math.nan
-
-    @property
-    def from_(self) -> Phase:
-        return self.source
-
-    @property
-    def to(self) -> Phase:
-        return self.target
 
     @property
     def changed(self) -> bool:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,3 +28,9 @@ class MocapSource(abc.ABC):
     @abc.abstractmethod
     def latest(self) -> Pose | None:
         """The newest pose, or None if none has arrived yet."""
+
+    @property
+    def faults(self) -> Mapping[str, Callable[[], None]]:
+        """The simulated faults this source can inject, by name (``<prefix>/sim/<id>/fault``, docs/daemon.md).
+        Default: none (real cameras)."""
+        return {}

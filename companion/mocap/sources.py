@@ -16,13 +16,15 @@ log = logging.getLogger("companion.mocap")
 
 
 class SimMocap(MocapSource):
-    """Poses read from a SimVehicle at the moment they are asked for (with the
-    plant's mocap noise and latency). ``stop()`` / ``resume()`` simulate the
-    cameras losing the rigid body."""
+    """Poses read from a vehicle that simulates motion capture (``Vehicle.measure``, e.g. a SimVehicle) at
+    the moment they are asked for, with its noise; ``latency`` (s, the vehicle's ``measure_latency``) dates
+    each pose that much before the reading. ``stop()`` / ``resume()`` (the faults ``mocap_off`` /
+    ``mocap_on``) simulate the cameras losing the rigid body."""
 
-    def __init__(self, vehicle, clock=time.time):
+    def __init__(self, vehicle, clock=time.time, latency: float = 0.0):
         self.vehicle = vehicle
         self.clock = clock
+        self.latency = latency
         self.running = True
 
     async def start(self) -> None:
@@ -37,12 +39,15 @@ class SimMocap(MocapSource):
     def resume(self) -> None:
         self.running = True
 
+    @property
+    def faults(self):
+        return {"mocap_off": self.stop, "mocap_on": self.resume}
+
     def latest(self) -> Pose | None:
         if not self.running:
             return None
         t, p, v = self.vehicle.measure()
-        latency = getattr(getattr(self.vehicle.plant, "params", None), "mocap_latency", 0.0)
-        return Pose(t - latency, self.clock(), np.asarray(p, float), np.array([1.0, 0.0, 0.0, 0.0]),
+        return Pose(t - self.latency, self.clock(), np.asarray(p, float), np.array([1.0, 0.0, 0.0, 0.0]),
                     np.asarray(v, float))
 
 

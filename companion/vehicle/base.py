@@ -5,15 +5,32 @@ converts to its autopilot's frame (PX4: NED). Every command is async and
 raises VehicleError with a clear message when the vehicle refuses it.
 ``set_setpoint`` is synchronous and non-blocking: the driver streams the
 latest setpoint to the autopilot.
+
+The contract is the whole of what the daemon calls. Every driver implements
+the abstract methods. The optional capabilities have a documented default
+here, which a driver overrides when it has the capability:
+
+* ``preflight()``: the checks before a flight (default: none, ``[]``);
+* ``forward_mocap(pose)``: feed a mocap pose to the autopilot's estimator
+  (default: nothing to feed, False);
+* ``simulates_mocap`` / ``measure()`` / ``measure_latency``: what simulated
+  motion capture sees (default: no simulated mocap; a real vehicle is seen by
+  real cameras);
+* ``faults``: the simulated faults it can inject, by name (default: none).
 """
 
 from __future__ import annotations
 
 import abc
 import enum
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from ..mocap.base import Pose
 
 
 class AutopilotMode(str, enum.Enum):
@@ -88,3 +105,40 @@ class Vehicle(abc.ABC):
     @abc.abstractmethod
     async def kill(self) -> None:
         """Stop the motors now (flight termination): for emergencies only."""
+
+    @abc.abstractmethod
+    def safe_setpoint_threadsafe(self) -> None:
+        """Send a zero-velocity setpoint now, from any thread, while the event loop may be stalled (the
+        daemon's watchdog thread calls it). Only while setpoints are streamed; never raises for a lost link."""
+
+    # ------------------------------------------------ optional capabilities (documented defaults)
+
+    #: The driver simulates motion capture: :meth:`measure` gives what the cameras would see.
+    simulates_mocap: ClassVar[bool] = False
+
+    async def preflight(self) -> list[tuple[str, bool, str]]:
+        """What matters before a flight: (name, ok, detail) per check; reads, never writes.
+        Default: no checks (``[]``)."""
+        return []
+
+    def forward_mocap(self, pose: Pose) -> bool:
+        """Send one mocap pose to the autopilot's estimator: non-blocking, any thread, never raises;
+        True if it was sent. Default: no estimator to feed, False."""
+        return False
+
+    @property
+    def measure_latency(self) -> float:
+        """s: how old a :meth:`measure` reading is (its measurement time is the returned time minus this).
+        Default 0."""
+        return 0.0
+
+    def measure(self) -> tuple[float, np.ndarray, np.ndarray]:
+        """Simulated motion capture: (time, ENU position, ENU velocity), ``measure_latency`` old, with the
+        simulated noise. Only where ``simulates_mocap``; the default raises NotImplementedError."""
+        raise NotImplementedError(f"{type(self).__name__} has no simulated motion capture")
+
+    @property
+    def faults(self) -> Mapping[str, Callable[[], None]]:
+        """The simulated faults this driver can inject, by name (``<prefix>/sim/<id>/fault``, docs/daemon.md).
+        Default: none (a real vehicle)."""
+        return {}

@@ -14,7 +14,9 @@ small autopilot mimics what the daemon relies on in PX4:
   the daemon's own watchdog must catch a stalled loop;
 * test hooks: ``pilot_takeover()`` (the mode switches to MANUAL and the
   pilot holds position), ``lose_link()`` / ``restore_link()``,
-  ``refuse_offboard``.
+  ``refuse_offboard``; the first three are its ``faults`` (``pilot_takeover``,
+  ``link_loss``, ``link_restore``);
+* simulated motion capture: ``measure()``, ``measure_latency`` old.
 
 ``set_setpoint`` and ``safe_setpoint_threadsafe`` may be called from any
 thread (the watchdog runs in its own thread).
@@ -63,6 +65,8 @@ class IdealPlant:
 
 
 class SimVehicle(Vehicle):
+    simulates_mocap = True
+
     def __init__(self, *, plant: str = "realistic", params: MultirotorParams | None = None, T: float = 0.05,
                  dt: float = 0.01, home=(0.0, 0.0, 0.0), seed: int = 0, refuse_offboard: bool = False,
                  clock=time.time):
@@ -189,6 +193,11 @@ class SimVehicle(Vehicle):
     def restore_link(self) -> None:
         self._link = True
 
+    @property
+    def faults(self):
+        return {"pilot_takeover": self.pilot_takeover, "link_loss": self.lose_link,
+                "link_restore": self.restore_link}
+
     # ------------------------------------------------------------ telemetry
     def state(self) -> VehicleState:
         with self._lock:
@@ -198,6 +207,11 @@ class SimVehicle(Vehicle):
             in_air=bool(p[2] - self.home[2] > 0.05), mode=self._mode, position=p, velocity=v, battery=1.0,
             health_ok=True,
         )
+
+    @property
+    def measure_latency(self) -> float:
+        """The realistic plant's ``mocap_latency``; the ideal plant is measured exactly (0)."""
+        return float(self.plant.params.mocap_latency) if isinstance(self.plant, Multirotor) else 0.0
 
     def measure(self) -> tuple[float, np.ndarray, np.ndarray]:
         """What motion capture sees now: (time, position, velocity), with the

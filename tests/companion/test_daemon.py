@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from companion import keys, wire
+from companion.vehicle.base import AutopilotMode
 from companion.transport.memory import MemoryBus
 from tests.companion.daemon_harness import Fleet, make_config, sim_vehicle
 
@@ -435,6 +436,11 @@ def test_a_daemon_started_with_the_vehicle_in_the_air_holds_and_can_land_it():
         async with Fleet(cfg, ids=[1], vehicles={1: v}) as f:
             await f.until_phase("HOLD", 3)
             assert v.state().mode.value == "hold"
+            # through the state machine's own row, recorded in its history
+            sm = f.daemons[1].sm
+            assert [(t.source.name, t.target.name, type(t.event).__name__) for t in sm.history[:2]] == [
+                ("BOOT", "CONNECTED", "VehicleConnected"), ("CONNECTED", "HOLD", "ConnectedInAir")]
+            assert sm.expected_modes == {AutopilotMode.HOLD}
             f.cmd(wire.Command.LAND)
             await f.until(lambda: not v.state().in_air and not v.state().armed, 10, "landed")
     run(go())
@@ -526,9 +532,23 @@ def test_a_geofence_hold_sets_the_geofence_flag():
         cfg = cfg.model_copy(update={"safety": cfg.safety.model_copy(update={
             "geofence": cfg.safety.geofence.model_copy(update={"min": [-0.9, -5.0, 0.0], "max": [5.0, 5.0, 3.0]})})})
         async with Fleet(cfg, ids=[1]) as f:
+            heard = {wire.Kind.STATE: [], wire.Kind.HEALTH: []}
+
+            def on(kind):
+                def handler(key, payload, recv_time):
+                    msg, _ = wire.safe_decode(kind, payload, expected_id=1, now=recv_time)
+                    if msg is not None:
+                        heard[kind].append(msg.flags)
+                return handler
+            f.ground.subscribe(keys.state(f.prefix, 1), on(wire.Kind.STATE))
+            f.ground.subscribe(keys.health(f.prefix, 1), on(wire.Kind.HEALTH))
             await f.formation()
             await f.until_phase("HOLD", 10)
             assert f.daemons[1]._flags() & wire.HealthFlag.GEOFENCE_BREACH
+            f.cmd(wire.Command.STATUS_REQUEST)  # a HEALTH at the next tick
+            # on the wire, not only in the daemon: the ground sees why the agent holds
+            await f.until(lambda: all(any(fl & wire.HealthFlag.GEOFENCE_BREACH for fl in heard[k]) for k in heard),
+                          2, "GEOFENCE_BREACH in STATE and HEALTH")
     run(go())
 
 

@@ -14,7 +14,7 @@ import companion.statemachine as S
 from companion.config import SafetyConfig
 from companion.statemachine import (
     AIRBORNE, ALL_EVENTS, FAILSAFE_EVENTS, GROUND, GUARDS, TABLE, Action, Armed, CmdHold, CmdKill, CmdLand,
-    CmdStart, CmdTakeoff, Disarmed, Error, FlightStateMachine, GeofenceBreach, GroundLost, GroundRecovered,
+    CmdStart, CmdTakeoff, ConnectedInAir, Disarmed, Error, FlightStateMachine, GeofenceBreach, GroundLost, GroundRecovered,
     HoldTimeout, Landed, LinkLost,
     LinkRecovered, LoopStalled, MocapLost, MocapLostLong, MocapRecovered, OffboardRefused, Output, Phase,
     NetworkLost, NetworkRecovered, PeerHold, PilotTakeover, ReachedAltitude, SeparationViolation, Shutdown,
@@ -184,7 +184,7 @@ def test_module_docstring_shows_the_table():
 def test_every_phase_has_a_wire_mode_and_a_command():
     for phase in Phase:
         assert isinstance(phase.flight_mode, FlightMode)
-        assert isinstance(phase.command, Output) and phase.output is phase.command
+        assert isinstance(phase.command, Output)
     assert P.FORMATION.flight_mode is FlightMode.FORMATION and P.KILLED.flight_mode is FlightMode.KILLED
     assert P.HOLD.flight_mode is FlightMode.HOLD and P.STANDDOWN.flight_mode is FlightMode.STANDDOWN
     assert P.HOVER.flight_mode is FlightMode.HOVER and P.FAILSAFE_LAND.flight_mode is FlightMode.FAILSAFE_LAND
@@ -215,7 +215,7 @@ def test_nominal_flight_by_hand():
     ]
     for n, (ev, phase, actions, output) in enumerate(steps):
         tr = sm.handle(ev, T0 + n)
-        assert (tr.from_, tr.to, tr.actions, sm.output) == (steps[n - 1][1] if n else P.BOOT, phase, actions, output)
+        assert (tr.source, tr.target, tr.actions, sm.output) == (steps[n - 1][1] if n else P.BOOT, phase, actions, output)
         assert tr.time == T0 + n and tr.event is ev and tr.changed
         if isinstance(ev, CmdTakeoff):
             assert sm.takeoff_altitude == 1.2
@@ -225,12 +225,31 @@ def test_nominal_flight_by_hand():
     assert sm.since == T0 + len(steps) - 1 and not sm.wants_exit
 
 
-def test_takeoff_from_armed_does_not_arm_again_and_aliases_are_the_same_actions():
+def test_takeoff_from_armed_does_not_arm_again():
     sm = machine_in(P.ARMED)
-    assert fire(sm, CmdTakeoff(2.0)).actions == [Action.TAKEOFF]
-    assert Action.TAKEOFF is Action.AUTOPILOT_TAKEOFF and Action.HOLD is Action.AUTOPILOT_HOLD
-    assert Action.LAND is Action.AUTOPILOT_LAND and Action.STOP is Action.STOP_OFFBOARD
+    assert fire(sm, CmdTakeoff(2.0)).actions == [Action.AUTOPILOT_TAKEOFF]
     assert fire(machine_in(P.ARMED), Disarmed()).target is P.CONNECTED
+
+
+def test_the_api_has_no_aliases():
+    assert [a.name for a in Action] == ["ARM", "AUTOPILOT_TAKEOFF", "START_OFFBOARD", "AUTOPILOT_HOLD",
+                                        "AUTOPILOT_LAND", "STOP_OFFBOARD", "KILL"]
+    assert len(Action.__members__) == len(Action)  # no member is another's alias
+    assert not hasattr(Phase.HOVER, "output")
+    tr = fire(machine_in(P.CONNECTED), CmdTakeoff(1.0))
+    assert not hasattr(tr, "from_") and not hasattr(tr, "to")
+
+
+def test_connected_in_the_air_holds_through_the_table():
+    sm = machine_in(P.CONNECTED)
+    t = now_of(sm)
+    tr = sm.handle(ConnectedInAir(), t)
+    assert (tr.source, tr.target, tr.actions) == (P.CONNECTED, P.HOLD, [Action.AUTOPILOT_HOLD])
+    assert sm.phase is P.HOLD and sm.history[-1] is tr and sm.since == t and sm.output is Output.AUTOPILOT_HOLD
+    assert sm.hold_causes == set() and sm.hold_deadline is None  # no timer: the ground lands it
+    assert sm.tick(t + 100.0) is None
+    assert sm.expected_modes == {AutopilotMode.HOLD}  # the takeover check covers this hold too
+    assert fire(sm, CmdLand()).target is P.LANDING
 
 
 @pytest.mark.parametrize("alt", [math.nan, math.inf, -1.0, 0.0, True, "1.2"])
