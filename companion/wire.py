@@ -1,9 +1,15 @@
 """Versioned, compact, little-endian binary wire format for companion messages.
 
 Every message starts with an 18-byte common header followed by a per-kind body.
-The layout is documented field by field in ``docs/wire_format.md``; the
-``struct.Struct`` objects below are the single source of truth and the docs and
-tests are checked against them.
+Each layout is declared once, as a field table (:class:`Layout`, a tuple of
+:class:`Field`: name, struct format, check, one-line description) next to its
+message class, e.g. :data:`STATE_LAYOUT` above :class:`State`. The structs
+(:data:`HEADER`, :data:`STATE_BODY`, ...), encoding, decoding, per-field
+validation and the layout tables of ``docs/wire_format.md`` all come from those
+tables (``python -m companion.wire docs/wire_format.md`` rewrites the tables;
+a test fails while they differ). Rules that tie two fields together (a 2-D
+STATE has z = 0, a TIMESYNC response has t2 >= t1, ...) are each class's
+``_check_rules``.
 
 Decoding is strict: anything that is not a well-formed, plausible message of a
 known version and kind raises :class:`WireError` (a ``ValueError``) whose
@@ -33,9 +39,12 @@ reason         meaning
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
+import re
 import struct
+import sys
 import threading
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -45,35 +54,49 @@ from typing import Any, ClassVar, Final, TypeAlias
 __all__ = [
     "ANY",
     "CMD_BODY",
+    "CMD_LAYOUT",
     "CMD_PAYLOAD_MAX",
     "Cmd",
     "Command",
     "DropCounter",
     "EDGE_ENTRY",
+    "EDGE_LAYOUT",
     "EdgeStats",
+    "Field",
     "FlightMode",
     "Frame",
     "HEADER",
+    "HEADER_LAYOUT",
     "HEALTH_BODY",
+    "HEALTH_LAYOUT",
     "Health",
     "HealthFlag",
     "Kind",
+    "LAYOUTS",
+    "Layout",
     "MAGIC",
     "MOCAP_BODY",
+    "MOCAP_LAYOUT",
     "Message",
     "Mocap",
     "REASONS",
     "STATE_BODY",
+    "STATE_LAYOUT",
     "SeqCounter",
     "State",
     "TIMESYNC_BODY",
+    "TIMESYNC_REQUEST_LAYOUT",
+    "TIMESYNC_RESPONSE_LAYOUT",
+    "Tail",
     "TimeSyncRequest",
     "TimeSyncResponse",
     "VERSION",
     "WireError",
     "decode",
+    "doc_tables",
     "format_assignment",
     "format_start_payload",
+    "render_docs",
     "safe_decode_detail",
     "parse_start_payload",
     "parse_assignment",
@@ -84,26 +107,11 @@ __all__ = [
 _log = logging.getLogger(__name__)
 
 # --------------------------------------------------------------------------
-# Constants and layouts
+# Constants (the layouts are the field tables below, one per kind)
 # --------------------------------------------------------------------------
 
 MAGIC: Final = b"CP"
 VERSION: Final = 1
-
-#: magic, version, kind, sender id, seq, send time
-HEADER: Final = struct.Struct("<2sBBHId")  # 18 bytes
-#: k, meas time, dim, position[3], velocity[3], mode, flags
-STATE_BODY: Final = struct.Struct("<qdB3d3dBH")  # 68 bytes
-#: frame, meas time, position[3], quaternion[4] (w, x, y, z)
-MOCAP_BODY: Final = struct.Struct("<Bd3d4d")  # 65 bytes
-#: command, target id, epoch, arg, payload length (payload bytes follow)
-CMD_BODY: Final = struct.Struct("<BHddH")  # 21 bytes
-#: mode, flags, missed deadlines, jitter p99, loop rate, clock offset, count
-HEALTH_BODY: Final = struct.Struct("<BHIfffB")  # 20 bytes
-#: neighbour id, mean, p95, max delay, tau samples, loss fraction, active
-EDGE_ENTRY: Final = struct.Struct("<HfffBfB")  # 20 bytes
-#: peer id, t0, t1, t2
-TIMESYNC_BODY: Final = struct.Struct("<Hddd")  # 26 bytes
 
 CMD_PAYLOAD_MAX: Final = 1024
 HEALTH_MAX_EDGES: Final = 255
@@ -447,11 +455,6 @@ def format_assignment(slots) -> str:
     return text
 
 
-def _flags(name: str, x: Any) -> None:
-    v = _int(name, x, 0, _U16_MAX)
-    if v & ~_HEALTH_FLAGS_KNOWN:
-        raise WireError("range", f"{name}=0x{v:04x} sets reserved bits 0x{v & ~_HEALTH_FLAGS_KNOWN:04x}")
-
 
 def _not_future(name: str, t: float, now: float | None, tolerance: float) -> None:
     if now is not None and t > now + tolerance:
@@ -459,8 +462,411 @@ def _not_future(name: str, t: float, now: float | None, tolerance: float) -> Non
 
 
 # --------------------------------------------------------------------------
-# Messages
+# Field tables
 # --------------------------------------------------------------------------
+#
+# A Layout is one kind's fields in wire order. Each Field names a struct format
+# ("d", or "3d" for a vector of three f64) and a Check, the kind of validation:
+# UINT, TIME / STAMP, Range, Member (an enum), Flags, Choice, BOOL, UnitNorm,
+# Finite, plus three for bytes that are no attribute of the message: FRAMING
+# (the header's magic, version and kind), ZERO_IN_REQUEST and Length. A Check validates a
+# value (encode, and decode after the message is built), may check and convert
+# the raw value at decode (``from_wire``), converts for struct (``to_wire``)
+# and on construction (``normalise``), and writes the range column of the docs.
+
+_TYPE_NAMES: Final = {"B": "u8", "H": "u16", "I": "u32", "q": "i64", "f": "f32", "d": "f64", "s": "bytes"}
+_INT_MAX: Final = {"B": 0xFF, "H": _U16_MAX, "I": _U32_MAX, "q": _I64_MAX}
+
+
+def _num(x: float) -> str:
+    """A bound as the docs write it: ``1e4``, ``100``, ``0``, ``1e-3``."""
+    if x != 0 and math.isfinite(x):
+        e = round(math.log10(abs(x)))
+        if (e >= 4 or e <= -3) and abs(x) == 10.0 ** e:
+            return f"{'-' if x < 0 else ''}1e{e}"
+    return f"{x:g}"
+
+
+class Check:
+    """How a field is validated; this base accepts any value and converts nothing."""
+
+    #: False for bytes that are not an attribute of the message class.
+    stored: ClassVar[bool] = True
+
+    def validate(self, name: str, value: Any, code: str) -> None:
+        """Raise WireError unless ``value`` (a scalar, or one component of a vector) is valid.
+        ``code`` is the field's struct character."""
+
+    def validate_vector(self, name: str, value: tuple) -> None:
+        """A vector as a whole, after each component passed :meth:`validate`."""
+
+    def from_wire(self, name: str, raw: Any) -> Any:
+        """The raw unpacked value, checked and converted at decode before the message is built."""
+        return raw
+
+    def to_wire(self, value: Any) -> Any:
+        """What struct packs for ``value``."""
+        return value
+
+    def normalise(self, value: Any) -> Any:
+        """The value the message stores when constructed with ``value``."""
+        return value
+
+    def note(self, f: Field) -> str:
+        """The range part of the docs table's last column."""
+        return ""
+
+
+class _Framing(Check):
+    """The header's magic, version and kind: decode() checks them first, each with its own reason."""
+
+    stored = False
+
+
+class _UInt(Check):
+    """An integer from 0 to the largest value of its struct type (an i64 must not be negative)."""
+
+    def validate(self, name: str, value: Any, code: str) -> None:
+        _int(name, value, 0, _INT_MAX[code])
+
+    def note(self, f: Field) -> str:
+        return "`>= 0`" if f.code == "q" else ""
+
+
+class Finite(Check):
+    """A finite number. With ``nan_is_none``, NaN on the wire is ``None`` in Python (absent)."""
+
+    def __init__(self, *, nan_is_none: bool = False) -> None:
+        self.nan_is_none = nan_is_none
+
+    def validate(self, name: str, value: Any, code: str) -> None:
+        if not (self.nan_is_none and value is None):
+            _finite(name, value)
+
+    def to_wire(self, value: Any) -> Any:
+        return math.nan if self.nan_is_none and value is None else value
+
+    def normalise(self, value: Any) -> Any:
+        if self.nan_is_none and isinstance(value, float) and math.isnan(value):
+            return None
+        return value
+
+
+class _Time(Check):
+    """A time in (0, TIME_LIMIT_S] s. A ``stamp`` must also not be ahead of the receiver's clock
+    when decode() is given ``now``."""
+
+    def __init__(self, *, stamp: bool) -> None:
+        self.stamp = stamp
+
+    def validate(self, name: str, value: Any, code: str) -> None:
+        _time(name, value)
+
+
+class Range(Check):
+    """A finite number in [lo, hi] (each component of a vector)."""
+
+    def __init__(self, lo: float, hi: float, *, note: str | None = None) -> None:
+        self.lo, self.hi, self._note = lo, hi, note
+
+    def validate(self, name: str, value: Any, code: str) -> None:
+        _bounded(name, value, self.lo, self.hi)
+
+    def note(self, f: Field) -> str:
+        if self._note is not None:
+            return self._note
+        return ("each in " if f.count > 1 else "") + f"`[{_num(self.lo)}, {_num(self.hi)}]`"
+
+
+class Member(Check):
+    """A value of an IntEnum."""
+
+    def __init__(self, enum: type[IntEnum]) -> None:
+        self.enum = enum
+
+    def validate(self, name: str, value: Any, code: str) -> None:
+        _enum(name, self.enum, value)
+
+    def to_wire(self, value: Any) -> Any:
+        return int(value)
+
+    def normalise(self, value: Any) -> Any:
+        return _as_enum(self.enum, value)
+
+    def note(self, f: Field) -> str:
+        return f"`{self.enum.__name__}`"
+
+
+class Flags(Check):
+    """An IntFlag bit field; bits outside ``known`` are reserved and must be 0."""
+
+    def __init__(self, flags: type[IntFlag], known: int) -> None:
+        self.flags, self.known = flags, known
+
+    def validate(self, name: str, value: Any, code: str) -> None:
+        v = _int(name, value, 0, _INT_MAX[code])
+        if v & ~self.known:
+            raise WireError("range", f"{name}=0x{v:04x} sets reserved bits 0x{v & ~self.known:04x}")
+
+    def to_wire(self, value: Any) -> Any:
+        return int(value)
+
+    def normalise(self, value: Any) -> Any:
+        return _as_enum(self.flags, value)
+
+    def note(self, f: Field) -> str:
+        return f"`{self.flags.__name__}` bit field"
+
+
+class Choice(Check):
+    """One of a few integers."""
+
+    def __init__(self, *values: int) -> None:
+        self.values = values
+
+    def validate(self, name: str, value: Any, code: str) -> None:
+        if isinstance(value, bool) or not isinstance(value, int) or value not in self.values:
+            raise WireError("range", f"{name}={value!r} must be {' or '.join(map(str, self.values))}")
+
+    def note(self, f: Field) -> str:
+        return " or ".join(f"`{v}`" for v in self.values)
+
+
+class _Bool(Check):
+    """A bool, one byte 0 or 1 on the wire."""
+
+    def validate(self, name: str, value: Any, code: str) -> None:
+        if not isinstance(value, bool):
+            raise WireError("range", f"{name}={value!r} must be a bool")
+
+    def from_wire(self, name: str, raw: Any) -> Any:
+        if raw not in (0, 1):
+            raise WireError("range", f"{name}={raw} must be 0 or 1")
+        return bool(raw)
+
+    def to_wire(self, value: Any) -> Any:
+        return int(value)
+
+    def normalise(self, value: Any) -> Any:
+        return bool(value) if type(value) is int and value in (0, 1) else value
+
+    def note(self, f: Field) -> str:
+        return "`0` or `1`"
+
+
+class UnitNorm(Check):
+    """A vector of finite components whose Euclidean norm is 1 within ``tolerance`` (reason ``quaternion``)."""
+
+    def __init__(self, tolerance: float) -> None:
+        self.tolerance = tolerance
+
+    def validate(self, name: str, value: Any, code: str) -> None:
+        _finite(name, value)
+
+    def validate_vector(self, name: str, value: tuple) -> None:
+        norm = math.sqrt(math.fsum(c * c for c in value))
+        if abs(norm - 1.0) > self.tolerance:
+            raise WireError("quaternion", f"{name} norm {norm:.6f} is not 1 within {self.tolerance:g}")
+
+    def note(self, f: Field) -> str:
+        return f"`abs(norm - 1) <= {_num(self.tolerance)}`"
+
+
+class _ZeroInRequest(Check):
+    """Bytes a TIMESYNC_REQUEST does not use (it shares the response's layout): exactly 0."""
+
+    stored = False
+
+    def from_wire(self, name: str, raw: Any) -> Any:
+        _finite(name, raw)
+        if raw != 0.0:
+            raise WireError("range", f"{name}={raw!r} must be 0 in a request")
+        return raw
+
+    def to_wire(self, value: Any) -> Any:
+        return 0.0
+
+
+class Length(Check):
+    """The number of items of the kind's :class:`Tail`: packed and read by the message class."""
+
+    stored = False
+
+    def __init__(self, limit: int, what: str) -> None:
+        self.limit, self.what = limit, what
+
+    def from_wire(self, name: str, raw: Any) -> Any:
+        if raw > self.limit:
+            raise WireError("range", f"{name.rpartition('.')[0]}.{self.what} {raw} exceeds {self.limit}")
+        return raw
+
+    def note(self, f: Field) -> str:
+        return f"`<= {self.limit}`"
+
+
+FRAMING: Final = _Framing()
+UINT: Final = _UInt()
+#: an absolute time; a STAMP is also checked against the receiver's clock (``now``)
+TIME: Final = _Time(stamp=False)
+STAMP: Final = _Time(stamp=True)
+BOOL: Final = _Bool()
+ZERO_IN_REQUEST: Final = _ZeroInRequest()
+
+
+@dataclass(frozen=True)
+class Field:
+    """One field of a layout: ``fmt`` is its struct format (``"d"``, or ``"3d"`` for a vector of
+    three); ``parts`` optionally names a vector's components (``"wxyz"``; default ``[0]``, ``[1]``, ...)."""
+
+    name: str
+    fmt: str
+    check: Check
+    doc: str = ""
+    parts: str = ""
+    code: str = field(init=False, repr=False)
+    count: int = field(init=False, repr=False)
+    size: int = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        code = self.fmt[-1]
+        object.__setattr__(self, "code", code)
+        object.__setattr__(self, "count", 1 if code == "s" else int(self.fmt[:-1] or 1))
+        object.__setattr__(self, "size", struct.calcsize("<" + self.fmt))
+
+    @property
+    def type_name(self) -> str:
+        name = _TYPE_NAMES[self.code]
+        return f"{name}[{self.count}]" if self.count > 1 else name
+
+    def normalise(self, value: Any) -> Any:
+        if self.count > 1:
+            value = _vec(value, self.count)
+        elif self.code == "f":
+            value = _f32(value)
+        return self.check.normalise(value)
+
+    def validate(self, name: str, value: Any) -> None:
+        if self.count == 1:
+            self.check.validate(name, value, self.code)
+            return
+        if not isinstance(value, tuple) or len(value) != self.count:
+            raise WireError("range", f"{name} must have {self.count} components")
+        for i, c in enumerate(value):
+            self.check.validate(f"{name}.{self.parts[i]}" if self.parts else f"{name}[{i}]", c, self.code)
+        self.check.validate_vector(name, value)
+
+    def doc_cell(self) -> str:
+        return ", ".join(p for p in (self.doc, self.check.note(self)) if p)
+
+
+@dataclass(frozen=True)
+class Tail:
+    """The variable part after a kind's fields: as many items of ``item_size`` bytes as its
+    :class:`Length` field says. Only documented here; the message class packs and parses it
+    (a UTF-8 string and a list of sub-records share nothing a table would capture)."""
+
+    name: str
+    type_name: str
+    item_size: int
+    max_count: int
+    size_text: str  # the docs' Size column, e.g. "n"
+    total_text: str  # the docs' Kinds table, e.g. "payload length"
+    doc: str
+
+
+class Layout:
+    """One kind's fields in wire order (and its Tail): the struct, pack, unpack, check, docs."""
+
+    def __init__(self, name: str, fields: Iterable[Field], *, tail: Tail | None = None) -> None:
+        self.name = name
+        self.fields: tuple[Field, ...] = tuple(fields)
+        self.tail = tail
+        self.struct = struct.Struct("<" + "".join(f.fmt for f in self.fields))
+        self.size = self.struct.size
+        #: the fields that are attributes of the message class
+        self.stored: tuple[Field, ...] = tuple(f for f in self.fields if f.check.stored)
+        #: the time stamps decode(now=...) checks
+        self.stamps: tuple[str, ...] = tuple(f.name for f in self.fields
+                                             if isinstance(f.check, _Time) and f.check.stamp)
+        self._pack_plan = tuple((f.name, f.check.stored, f.count > 1, f.check.to_wire) for f in self.fields)
+
+    def __repr__(self) -> str:
+        return f"Layout({self.name!r}, {self.struct.format!r})"
+
+    def pack(self, msg: Any, **wire_only: Any) -> bytes:
+        """The bytes of ``msg``'s fields; ``wire_only`` gives the fields that are not attributes."""
+        values: list[Any] = []
+        for name, stored, vector, to_wire in self._pack_plan:
+            v = to_wire(getattr(msg, name) if stored else wire_only.get(name))
+            if vector:
+                values.extend(v)
+            else:
+                values.append(v)
+        return self.struct.pack(*values)
+
+    def unpack(self, data: bytes, offset: int, prefix: str | None = None) -> dict[str, Any]:
+        """Every field's value at ``offset`` (a vector as a tuple), past its ``from_wire`` check."""
+        prefix = prefix or self.name
+        raw = self.struct.unpack_from(data, offset)
+        out: dict[str, Any] = {}
+        i = 0
+        for f in self.fields:
+            v = raw[i] if f.count == 1 else raw[i:i + f.count]
+            i += f.count
+            out[f.name] = f.check.from_wire(f"{prefix}.{f.name}", v)
+        return out
+
+    def attributes(self, values: Mapping[str, Any]) -> dict[str, Any]:
+        """The stored fields of an :meth:`unpack` result: keyword arguments of the message class."""
+        return {f.name: values[f.name] for f in self.stored}
+
+    def normalise(self, msg: Any) -> None:
+        for f in self.stored:
+            object.__setattr__(msg, f.name, f.normalise(getattr(msg, f.name)))
+
+    def check(self, msg: Any, prefix: str | None = None) -> None:
+        prefix = prefix or self.name
+        for f in self.stored:
+            f.validate(f"{prefix}.{f.name}", getattr(msg, f.name))
+
+    def markdown(self, start: int = 0, *, relative: bool = False) -> str:
+        """The docs table: offsets from ``start`` (``+n`` when ``relative``)."""
+        rows = [["Offset", "Size", "Type", "Field", "Units / range"]]
+        offset = start
+        for f in self.fields:
+            rows.append([f"+{offset}" if relative else str(offset), str(f.size), f.type_name, f.name, f.doc_cell()])
+            offset += f.size
+        if self.tail is not None:
+            t = self.tail
+            rows.append([str(offset), t.size_text, t.type_name, t.name, t.doc])
+        return _markdown(rows, right=2)
+
+
+def _markdown(rows: list[list[str]], right: int) -> str:
+    """A markdown table, columns padded but the last; the first ``right`` columns right-aligned."""
+    width = [max(len(r[c]) for r in rows) for c in range(len(rows[0]) - 1)]
+
+    def line(cells: list[str]) -> str:
+        return "| " + " | ".join([*(c.ljust(w) for c, w in zip(cells, width)), cells[-1]]) + " |"
+
+    rule = "".join("|" + ("-" * (w + 1) + ":" if c < right else "-" * (w + 2)) for c, w in enumerate(width))
+    return "\n".join([line(rows[0]), f"{rule}|{'-' * (len(rows[0][-1]) + 2)}|", *map(line, rows[1:])])
+
+
+# --------------------------------------------------------------------------
+# Messages: each kind's field table, then its class
+# --------------------------------------------------------------------------
+
+HEADER_LAYOUT: Final = Layout("header", (
+    Field("magic", "2s", FRAMING, f'`b"{MAGIC.decode()}"` ({" ".join(f"0x{b:02x}" for b in MAGIC)})'),
+    Field("version", "B", FRAMING, f"`{VERSION}`"),
+    Field("kind", "B", FRAMING, "see *Kinds*"),
+    Field("sender", "H", UINT, "agent id of the sender; must equal the id in the Zenoh key it arrived on "
+                               "when the receiver passes `expected_id`"),
+    Field("seq", "I", UINT, "per-sender, per-kind counter, starts at 0, wraps at 2^32 (compare with `seq_newer`)"),
+    Field("send_time", "d", STAMP, "s, swarm clock, time the frame was encoded"),
+))
+HEADER: Final = HEADER_LAYOUT.struct  # 18 bytes
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -469,43 +875,58 @@ class _Base:
     (UNIX time of the sender); ``seq`` is a per-sender, per-kind u32 counter."""
 
     KIND: ClassVar[Kind]
+    LAYOUT: ClassVar[Layout]
+    #: TIMESYNC kinds skip the future-stamp check: the clocks are not yet known to agree.
+    FUTURE_EXEMPT: ClassVar[bool] = False
 
     sender: int
     seq: int
     send_time: float
 
-    def _check_header(self) -> None:
-        name = self.KIND.name
-        _int(f"{name}.sender", self.sender, 0, _U16_MAX)
-        _int(f"{name}.seq", self.seq, 0, _U32_MAX)
-        _time(f"{name}.send_time", self.send_time)
+    def __post_init__(self) -> None:
+        self.LAYOUT.normalise(self)
 
     def validate(self, *, now: float | None = None,
                  future_tolerance: float = DEFAULT_FUTURE_TOLERANCE_S) -> None:
         """Raise :class:`WireError` unless every field is valid. With ``now``
         (receiver's swarm-clock time), also reject time stamps more than
         ``future_tolerance`` seconds ahead of it."""
-        self._check_header()
-        self._check_body()
-        if now is not None:
-            self._check_future(now, future_tolerance)
+        name = self.KIND.name
+        HEADER_LAYOUT.check(self, name)
+        self.LAYOUT.check(self, name)
+        self._check_rules()
+        if now is not None and not self.FUTURE_EXEMPT:
+            for layout in (HEADER_LAYOUT, self.LAYOUT):
+                for stamp in layout.stamps:
+                    _not_future(f"{name}.{stamp}", getattr(self, stamp), now, future_tolerance)
 
-    def _check_body(self) -> None:
-        raise NotImplementedError
-
-    def _check_future(self, now: float, tolerance: float) -> None:
-        _not_future(f"{self.KIND.name}.send_time", self.send_time, now, tolerance)
-
-    def _header(self) -> bytes:
-        return HEADER.pack(MAGIC, VERSION, int(self.KIND), self.sender, self.seq, self.send_time)
+    def _check_rules(self) -> None:
+        """Rules across fields, after every field passed its own check. None by default."""
 
     def encode(self) -> bytes:
         """Validate and serialise. Raises :class:`WireError` if invalid."""
         self.validate()
-        return self._header() + self._body()
+        return HEADER_LAYOUT.pack(self, magic=MAGIC, version=VERSION, kind=int(self.KIND)) + self._body()
 
     def _body(self) -> bytes:
-        raise NotImplementedError
+        return self.LAYOUT.pack(self)
+
+    @classmethod
+    def _decode(cls, header: dict[str, Any], data: bytes) -> _Base:
+        _need(data, HEADER.size + cls.LAYOUT.size, cls.KIND.name)
+        return cls(**header, **cls.LAYOUT.attributes(cls.LAYOUT.unpack(data, HEADER.size)))
+
+
+STATE_LAYOUT: Final = Layout("STATE", (
+    Field("k", "q", UINT, "sample index"),
+    Field("meas_time", "d", STAMP, "s, swarm clock: time of the measurement the state refers to"),
+    Field("dim", "B", Choice(2, 3)),
+    Field("position", "3d", Range(-POSITION_LIMIT_M, POSITION_LIMIT_M), "m, ENU"),
+    Field("velocity", "3d", Range(-VELOCITY_LIMIT_MPS, VELOCITY_LIMIT_MPS), "m/s, ENU"),
+    Field("mode", "B", Member(FlightMode)),
+    Field("flags", "H", Flags(HealthFlag, _HEALTH_FLAGS_KNOWN)),
+))
+STATE_BODY: Final = STATE_LAYOUT.struct  # 68 bytes
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -518,6 +939,7 @@ class State(_Base):
     """
 
     KIND: ClassVar[Kind] = Kind.STATE
+    LAYOUT: ClassVar[Layout] = STATE_LAYOUT
 
     k: int
     meas_time: float
@@ -527,35 +949,20 @@ class State(_Base):
     mode: FlightMode = FlightMode.UNKNOWN
     flags: HealthFlag = HealthFlag.NONE
 
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "position", _vec(self.position, 3))
-        object.__setattr__(self, "velocity", _vec(self.velocity, 3))
-        object.__setattr__(self, "mode", _as_enum(FlightMode, self.mode))
-        object.__setattr__(self, "flags", _as_enum(HealthFlag, self.flags))
-
-    def _check_body(self) -> None:
-        _int("STATE.k", self.k, 0, _I64_MAX)
-        _time("STATE.meas_time", self.meas_time)
-        if isinstance(self.dim, bool) or not isinstance(self.dim, int) or self.dim not in (2, 3):
-            raise WireError("range", f"STATE.dim={self.dim!r} must be 2 or 3")
-        for vec_name, vec, limit in (("position", self.position, POSITION_LIMIT_M),
-                                     ("velocity", self.velocity, VELOCITY_LIMIT_MPS)):
-            if not isinstance(vec, tuple) or len(vec) != 3:
-                raise WireError("range", f"STATE.{vec_name} must have 3 components")
-            for i, c in enumerate(vec):
-                _bounded(f"STATE.{vec_name}[{i}]", c, -limit, limit)
+    def _check_rules(self) -> None:
+        for vec_name, vec in (("position", self.position), ("velocity", self.velocity)):
             if self.dim == 2 and vec[2] != 0.0:
                 raise WireError("range", f"STATE.{vec_name}[2]={vec[2]!r} must be 0 when dim=2")
-        _enum("STATE.mode", FlightMode, self.mode)
-        _flags("STATE.flags", self.flags)
 
-    def _check_future(self, now: float, tolerance: float) -> None:
-        super()._check_future(now, tolerance)
-        _not_future("STATE.meas_time", self.meas_time, now, tolerance)
 
-    def _body(self) -> bytes:
-        return STATE_BODY.pack(self.k, self.meas_time, self.dim, *self.position, *self.velocity,
-                               int(self.mode), int(self.flags))
+MOCAP_LAYOUT: Final = Layout("MOCAP", (
+    Field("frame", "B", Member(Frame)),
+    Field("meas_time", "d", STAMP, "s, swarm clock: capture time"),
+    Field("position", "3d", Range(-POSITION_LIMIT_M, POSITION_LIMIT_M), "m, in `frame`"),
+    Field("quaternion", "4d", UnitNorm(QUATERNION_TOLERANCE),
+          "(w, x, y, z), Hamilton convention, rotates body-frame vectors into `frame`", parts="wxyz"),
+))
+MOCAP_BODY: Final = MOCAP_LAYOUT.struct  # 65 bytes
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -569,38 +976,35 @@ class Mocap(_Base):
     """
 
     KIND: ClassVar[Kind] = Kind.MOCAP
+    LAYOUT: ClassVar[Layout] = MOCAP_LAYOUT
 
     frame: Frame
     meas_time: float
     position: tuple[float, float, float]
     quaternion: tuple[float, float, float, float]
 
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "frame", _as_enum(Frame, self.frame))
-        object.__setattr__(self, "position", _vec(self.position, 3))
-        object.__setattr__(self, "quaternion", _vec(self.quaternion, 4))
 
-    def _check_body(self) -> None:
-        _enum("MOCAP.frame", Frame, self.frame)
-        _time("MOCAP.meas_time", self.meas_time)
-        if not isinstance(self.position, tuple) or len(self.position) != 3:
-            raise WireError("range", "MOCAP.position must have 3 components")
-        for i, c in enumerate(self.position):
-            _bounded(f"MOCAP.position[{i}]", c, -POSITION_LIMIT_M, POSITION_LIMIT_M)
-        if not isinstance(self.quaternion, tuple) or len(self.quaternion) != 4:
-            raise WireError("range", "MOCAP.quaternion must have 4 components")
-        for i, c in zip("wxyz", self.quaternion):
-            _finite(f"MOCAP.quaternion.{i}", c)
-        norm = math.sqrt(math.fsum(c * c for c in self.quaternion))
-        if abs(norm - 1.0) > QUATERNION_TOLERANCE:
-            raise WireError("quaternion", f"MOCAP.quaternion norm {norm:.6f} is not 1 within {QUATERNION_TOLERANCE:g}")
-
-    def _check_future(self, now: float, tolerance: float) -> None:
-        super()._check_future(now, tolerance)
-        _not_future("MOCAP.meas_time", self.meas_time, now, tolerance)
-
-    def _body(self) -> bytes:
-        return MOCAP_BODY.pack(int(self.frame), self.meas_time, *self.position, *self.quaternion)
+CMD_LAYOUT: Final = Layout("CMD", (
+    Field("command", "B", Member(Command)),
+    Field("target", "H", UINT, "agent id, `0` = all agents"),
+    Field("epoch", "d", Finite(nan_is_none=True),
+          "s, swarm clock: common start time; required (finite, `(0, 1e10]`) for START; optional for "
+          "SET_FORMATION (when the blend into the new formation starts; NaN: one second after receipt); "
+          "**NaN** for every other command"),
+    Field("arg", "d", Range(-CMD_ARG_LIMIT, CMD_ARG_LIMIT),
+          "command argument (TAKEOFF: target height in m, `> 0`)"),
+    Field("payload_len", "H", Length(CMD_PAYLOAD_MAX, "payload length"), "`n`"),
+), tail=Tail(
+    "payload", "bytes", 1, CMD_PAYLOAD_MAX, "n", "payload length",
+    "UTF-8 text (strict). SET_FORMATION: formation name or YAML snippet, must be non-empty. START: empty "
+    "(agent i takes formation slot i), or up to two fields joined by `;` in this order: "
+    "`assign=s_1,s_2,...,s_N`, agent i takes slot s_i: decimal, comma-separated, no spaces, a permutation of "
+    "1..N; and `from=x_1,y_1[,z_1]/.../x_N,y_N[,z_N]`, where each agent hovers (ENU m, the ground writes 2 "
+    "decimals), for `formation.entry`: 2 or 3 finite numbers each within 1e4 m, all with the same axes, as many "
+    "as slots; anything else is `range` (the daemon also rejects a START whose N is not the swarm's, with a log "
+    "line); 1024 bytes hold `assign=` for up to 281 agents, or both fields for 60 agents in 2-D (46 in 3-D) "
+    "with positions beyond 10 m"))
+CMD_BODY: Final = CMD_LAYOUT.struct  # 21 bytes, then the payload
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -616,17 +1020,13 @@ class Cmd(_Base):
     """
 
     KIND: ClassVar[Kind] = Kind.CMD
+    LAYOUT: ClassVar[Layout] = CMD_LAYOUT
 
     command: Command
     target: int = 0
     epoch: float | None = None
     arg: float = 0.0
     payload: str = ""
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "command", _as_enum(Command, self.command))
-        if isinstance(self.epoch, float) and math.isnan(self.epoch):
-            object.__setattr__(self, "epoch", None)
 
     def addressed_to(self, agent_id: int) -> bool:
         """True when this command is for ``agent_id`` (or for everyone)."""
@@ -650,9 +1050,7 @@ class Cmd(_Base):
         except UnicodeEncodeError as exc:
             raise WireError("utf8", f"CMD.payload is not encodable as UTF-8: {exc.reason}") from None
 
-    def _check_body(self) -> None:
-        _enum("CMD.command", Command, self.command)
-        _int("CMD.target", self.target, 0, _U16_MAX)
+    def _check_rules(self) -> None:
         if self.command == Command.START:
             if self.epoch is None:
                 raise WireError("nonfinite", "CMD.epoch is NaN but START requires an epoch")
@@ -661,7 +1059,6 @@ class Cmd(_Base):
             _time("CMD.epoch", self.epoch)  # optional: when the blend into the new formation starts
         elif self.epoch is not None:
             raise WireError("range", f"CMD.epoch={self.epoch!r} must be NaN for {Command(self.command).name}")
-        _bounded("CMD.arg", self.arg, -CMD_ARG_LIMIT, CMD_ARG_LIMIT)
         if self.command == Command.TAKEOFF and not self.arg > 0.0:
             raise WireError("range", f"CMD.arg={self.arg!r} (takeoff height) must be > 0")
         raw = self._payload_bytes()
@@ -672,10 +1069,37 @@ class Cmd(_Base):
         if self.command == Command.START:
             parse_start_payload(self.payload)
 
+    # The payload is the Tail: its length goes in payload_len, its bytes follow the fields.
     def _body(self) -> bytes:
         raw = self._payload_bytes()
-        epoch = math.nan if self.epoch is None else self.epoch
-        return CMD_BODY.pack(int(self.command), self.target, epoch, self.arg, len(raw)) + raw
+        return CMD_LAYOUT.pack(self, payload_len=len(raw)) + raw
+
+    @classmethod
+    def _decode(cls, header: dict[str, Any], data: bytes) -> Cmd:
+        fixed = HEADER.size + CMD_LAYOUT.size
+        if len(data) < fixed:
+            raise WireError("short", f"CMD needs at least {fixed} bytes, got {len(data)}")
+        body = CMD_LAYOUT.unpack(data, HEADER.size)
+        n = body["payload_len"]
+        _need(data, fixed + n, f"CMD with a {n}-byte payload")
+        try:
+            payload = data[fixed:].decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise WireError("utf8", f"CMD.payload is not valid UTF-8 at byte {exc.start}") from None
+        return cls(**header, **CMD_LAYOUT.attributes(body), payload=payload)
+
+
+EDGE_LAYOUT: Final = Layout("HEALTH.edges", (
+    Field("neighbour", "H", UINT, "neighbour agent id; not the sender, no duplicates"),
+    Field("mean_ms", "f", Range(-DELAY_LIMIT_MS, DELAY_LIMIT_MS),
+          "ms, mean one-way delay (small negatives possible with imperfect sync)"),
+    Field("p95_ms", "f", Range(-DELAY_LIMIT_MS, DELAY_LIMIT_MS), "ms, 95th percentile delay"),
+    Field("max_ms", "f", Range(-DELAY_LIMIT_MS, DELAY_LIMIT_MS), "ms, maximum delay"),
+    Field("tau_samples", "B", UINT, "current delay compensation, in sample periods"),
+    Field("loss", "f", Range(0.0, 1.0), "loss fraction"),
+    Field("active", "B", BOOL),
+))
+EDGE_ENTRY: Final = EDGE_LAYOUT.struct  # 20 bytes
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -688,6 +1112,8 @@ class EdgeStats:
     delay compensation in sample periods.
     """
 
+    LAYOUT: ClassVar[Layout] = EDGE_LAYOUT
+
     neighbour: int
     mean_ms: float
     p95_ms: float
@@ -697,22 +1123,28 @@ class EdgeStats:
     active: bool
 
     def __post_init__(self) -> None:
-        for name in ("mean_ms", "p95_ms", "max_ms", "loss"):
-            object.__setattr__(self, name, _f32(getattr(self, name)))
-        if type(self.active) is int and self.active in (0, 1):
-            object.__setattr__(self, "active", bool(self.active))
+        EDGE_LAYOUT.normalise(self)
 
     def _check(self, i: int, sender: int) -> None:
         p = f"HEALTH.edges[{i}]"
-        _int(f"{p}.neighbour", self.neighbour, 0, _U16_MAX)
+        EDGE_LAYOUT.check(self, p)
         if self.neighbour == sender:
             raise WireError("range", f"{p}.neighbour={self.neighbour} is the sender itself")
-        for name in ("mean_ms", "p95_ms", "max_ms"):
-            _bounded(f"{p}.{name}", getattr(self, name), -DELAY_LIMIT_MS, DELAY_LIMIT_MS)
-        _int(f"{p}.tau_samples", self.tau_samples, 0, 0xFF)
-        _bounded(f"{p}.loss", self.loss, 0.0, 1.0)
-        if not isinstance(self.active, bool):
-            raise WireError("range", f"{p}.active={self.active!r} must be a bool")
+
+
+HEALTH_LAYOUT: Final = Layout("HEALTH", (
+    Field("mode", "B", Member(FlightMode)),
+    Field("flags", "H", Flags(HealthFlag, _HEALTH_FLAGS_KNOWN)),
+    Field("missed_deadlines", "I", UINT, "control ticks that missed their deadline (cumulative)"),
+    Field("jitter_p99_ms", "f", Range(0.0, DELAY_LIMIT_MS), "ms, tick jitter 99th percentile"),
+    Field("loop_rate_hz", "f", Range(0.0, LOOP_RATE_LIMIT_HZ), "Hz, measured control loop rate"),
+    # Any finite float32: a wildly wrong clock is exactly what HEALTH must report.
+    Field("clock_offset_s", "f", Range(-_F32_MAX, _F32_MAX, note="any finite value"),
+          "s, estimate of (swarm clock − local clock)"),
+    Field("edge_count", "B", Length(HEALTH_MAX_EDGES, "edge count"), "`c`, number of entries that follow"),
+), tail=Tail("edges", "", EDGE_LAYOUT.size, HEALTH_MAX_EDGES, f"{EDGE_LAYOUT.size}·c",
+             f"{EDGE_LAYOUT.size} × edge count", "`c` edge entries (below)"))
+HEALTH_BODY: Final = HEALTH_LAYOUT.struct  # 20 bytes, then the edges
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -726,6 +1158,7 @@ class Health(_Base):
     """
 
     KIND: ClassVar[Kind] = Kind.HEALTH
+    LAYOUT: ClassVar[Layout] = HEALTH_LAYOUT
 
     mode: FlightMode
     flags: HealthFlag = HealthFlag.NONE
@@ -736,21 +1169,11 @@ class Health(_Base):
     edges: tuple[EdgeStats, ...] = field(default=())
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "mode", _as_enum(FlightMode, self.mode))
-        object.__setattr__(self, "flags", _as_enum(HealthFlag, self.flags))
-        for name in ("jitter_p99_ms", "loop_rate_hz", "clock_offset_s"):
-            object.__setattr__(self, name, _f32(getattr(self, name)))
+        super().__post_init__()
         if not isinstance(self.edges, tuple) and isinstance(self.edges, Iterable):
             object.__setattr__(self, "edges", tuple(self.edges))
 
-    def _check_body(self) -> None:
-        _enum("HEALTH.mode", FlightMode, self.mode)
-        _flags("HEALTH.flags", self.flags)
-        _int("HEALTH.missed_deadlines", self.missed_deadlines, 0, _U32_MAX)
-        _bounded("HEALTH.jitter_p99_ms", self.jitter_p99_ms, 0.0, DELAY_LIMIT_MS)
-        _bounded("HEALTH.loop_rate_hz", self.loop_rate_hz, 0.0, LOOP_RATE_LIMIT_HZ)
-        # Any finite float32: a wildly wrong clock is exactly what HEALTH must report.
-        _bounded("HEALTH.clock_offset_s", self.clock_offset_s, -_F32_MAX, _F32_MAX)
+    def _check_rules(self) -> None:
         if not isinstance(self.edges, tuple) or len(self.edges) > HEALTH_MAX_EDGES:
             raise WireError("range", f"HEALTH.edges must be a tuple of at most {HEALTH_MAX_EDGES} entries")
         seen: set[int] = set()
@@ -762,13 +1185,38 @@ class Health(_Base):
                 raise WireError("range", f"HEALTH.edges[{i}].neighbour={e.neighbour} is listed twice")
             seen.add(e.neighbour)
 
+    # The edges are the Tail: edge_count entries of EDGE_LAYOUT after the fields.
     def _body(self) -> bytes:
-        parts = [HEALTH_BODY.pack(int(self.mode), int(self.flags), self.missed_deadlines,
-                                  self.jitter_p99_ms, self.loop_rate_hz, self.clock_offset_s,
-                                  len(self.edges))]
-        parts.extend(EDGE_ENTRY.pack(e.neighbour, e.mean_ms, e.p95_ms, e.max_ms, e.tau_samples,
-                                     e.loss, int(e.active)) for e in self.edges)
-        return b"".join(parts)
+        return HEALTH_LAYOUT.pack(self, edge_count=len(self.edges)) + b"".join(map(EDGE_LAYOUT.pack, self.edges))
+
+    @classmethod
+    def _decode(cls, header: dict[str, Any], data: bytes) -> Health:
+        fixed = HEADER.size + HEALTH_LAYOUT.size
+        if len(data) < fixed:
+            raise WireError("short", f"HEALTH needs at least {fixed} bytes, got {len(data)}")
+        body = HEALTH_LAYOUT.unpack(data, HEADER.size)
+        count = body["edge_count"]
+        _need(data, fixed + count * EDGE_LAYOUT.size, f"HEALTH with {count} edges")
+        edges = tuple(EdgeStats(**EDGE_LAYOUT.attributes(
+            EDGE_LAYOUT.unpack(data, fixed + i * EDGE_LAYOUT.size, f"HEALTH.edges[{i}]"))) for i in range(count))
+        return cls(**header, **HEALTH_LAYOUT.attributes(body), edges=edges)
+
+
+TIMESYNC_RESPONSE_LAYOUT: Final = Layout("TIMESYNC_RESPONSE", (
+    Field("peer", "H", UINT, "request: id of the server asked (`0` = any); response: id of the client the "
+                             "answer is for"),
+    Field("t0", "d", TIME, "s, client clock: client send time (echoed in the response)"),
+    Field("t1", "d", TIME, "s, server clock: server receive time; exactly `0` in a request"),
+    Field("t2", "d", TIME, "s, server clock: server send time (`>= t1`); exactly `0` in a request"),
+))
+#: The response's layout, so that a server answers by filling in t1 / t2; a request has no
+#: t1 / t2 attributes, they are 0 on the wire.
+TIMESYNC_REQUEST_LAYOUT: Final = Layout("TIMESYNC_REQUEST", (
+    *TIMESYNC_RESPONSE_LAYOUT.fields[:2],
+    *(dataclasses.replace(f, check=ZERO_IN_REQUEST) for f in TIMESYNC_RESPONSE_LAYOUT.fields[2:]),
+))
+TIMESYNC_BODY: Final = TIMESYNC_RESPONSE_LAYOUT.struct  # 26 bytes
+assert TIMESYNC_REQUEST_LAYOUT.struct.format == TIMESYNC_BODY.format
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -780,20 +1228,11 @@ class TimeSyncRequest(_Base):
     """
 
     KIND: ClassVar[Kind] = Kind.TIMESYNC_REQUEST
+    LAYOUT: ClassVar[Layout] = TIMESYNC_REQUEST_LAYOUT
+    FUTURE_EXEMPT: ClassVar[bool] = True
 
     peer: int = 0
     t0: float
-
-    def _check_body(self) -> None:
-        _int("TIMESYNC_REQUEST.peer", self.peer, 0, _U16_MAX)
-        _time("TIMESYNC_REQUEST.t0", self.t0)
-
-    def _check_future(self, now: float, tolerance: float) -> None:
-        # Exempt: clocks are not yet known to agree; measuring that is the point.
-        return
-
-    def _body(self) -> bytes:
-        return TIMESYNC_BODY.pack(self.peer, self.t0, 0.0, 0.0)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -806,6 +1245,8 @@ class TimeSyncResponse(_Base):
     """
 
     KIND: ClassVar[Kind] = Kind.TIMESYNC_RESPONSE
+    LAYOUT: ClassVar[Layout] = TIMESYNC_RESPONSE_LAYOUT
+    FUTURE_EXEMPT: ClassVar[bool] = True
 
     peer: int
     t0: float
@@ -820,20 +1261,9 @@ class TimeSyncResponse(_Base):
         delay = (t3 - self.t0) - (self.t2 - self.t1)
         return offset, delay
 
-    def _check_body(self) -> None:
-        _int("TIMESYNC_RESPONSE.peer", self.peer, 0, _U16_MAX)
-        _time("TIMESYNC_RESPONSE.t0", self.t0)
-        _time("TIMESYNC_RESPONSE.t1", self.t1)
-        _time("TIMESYNC_RESPONSE.t2", self.t2)
+    def _check_rules(self) -> None:
         if self.t2 < self.t1:
             raise WireError("range", f"TIMESYNC_RESPONSE.t2={self.t2!r} is before t1={self.t1!r}")
-
-    def _check_future(self, now: float, tolerance: float) -> None:
-        # Exempt: see TimeSyncRequest.
-        return
-
-    def _body(self) -> bytes:
-        return TIMESYNC_BODY.pack(self.peer, self.t0, self.t1, self.t2)
 
 
 Message: TypeAlias = State | Mocap | Cmd | Health | TimeSyncRequest | TimeSyncResponse
@@ -846,6 +1276,9 @@ _CLASSES: Final[Mapping[Kind, type[_Base]]] = {
     Kind.TIMESYNC_REQUEST: TimeSyncRequest,
     Kind.TIMESYNC_RESPONSE: TimeSyncResponse,
 }
+
+#: Every kind's body layout.
+LAYOUTS: Final[Mapping[Kind, Layout]] = {kind: cls.LAYOUT for kind, cls in _CLASSES.items()}
 
 
 # --------------------------------------------------------------------------
@@ -883,79 +1316,6 @@ def _need(data: bytes, size: int, name: str) -> None:
         raise WireError("size", f"{name} is {size} bytes, got {len(data)} ({len(data) - size} trailing)")
 
 
-def _decode_state(h: dict[str, Any], data: bytes) -> State:
-    _need(data, HEADER.size + STATE_BODY.size, "STATE")
-    k, t, dim, px, py, pz, vx, vy, vz, mode, flags = STATE_BODY.unpack_from(data, HEADER.size)
-    return State(**h, k=k, meas_time=t, dim=dim, position=(px, py, pz), velocity=(vx, vy, vz),
-                 mode=mode, flags=flags)
-
-
-def _decode_mocap(h: dict[str, Any], data: bytes) -> Mocap:
-    _need(data, HEADER.size + MOCAP_BODY.size, "MOCAP")
-    frame, t, px, py, pz, qw, qx, qy, qz = MOCAP_BODY.unpack_from(data, HEADER.size)
-    return Mocap(**h, frame=frame, meas_time=t, position=(px, py, pz), quaternion=(qw, qx, qy, qz))
-
-
-def _decode_cmd(h: dict[str, Any], data: bytes) -> Cmd:
-    fixed = HEADER.size + CMD_BODY.size
-    if len(data) < fixed:
-        raise WireError("short", f"CMD needs at least {fixed} bytes, got {len(data)}")
-    command, target, epoch, arg, n = CMD_BODY.unpack_from(data, HEADER.size)
-    if n > CMD_PAYLOAD_MAX:
-        raise WireError("range", f"CMD.payload length {n} exceeds {CMD_PAYLOAD_MAX}")
-    _need(data, fixed + n, f"CMD with a {n}-byte payload")
-    try:
-        payload = data[fixed:].decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise WireError("utf8", f"CMD.payload is not valid UTF-8 at byte {exc.start}") from None
-    if not math.isnan(epoch):
-        _finite("CMD.epoch", epoch)  # +-inf is nonfinite, not "epoch present"
-    return Cmd(**h, command=command, target=target, epoch=epoch, arg=arg, payload=payload)
-
-
-def _decode_health(h: dict[str, Any], data: bytes) -> Health:
-    fixed = HEADER.size + HEALTH_BODY.size
-    if len(data) < fixed:
-        raise WireError("short", f"HEALTH needs at least {fixed} bytes, got {len(data)}")
-    mode, flags, missed, jitter, rate, offset, count = HEALTH_BODY.unpack_from(data, HEADER.size)
-    _need(data, fixed + count * EDGE_ENTRY.size, f"HEALTH with {count} edges")
-    edges = []
-    for i in range(count):
-        nid, mean, p95, mx, tau, loss, active = EDGE_ENTRY.unpack_from(data, fixed + i * EDGE_ENTRY.size)
-        if active not in (0, 1):
-            raise WireError("range", f"HEALTH.edges[{i}].active={active} must be 0 or 1")
-        edges.append(EdgeStats(neighbour=nid, mean_ms=mean, p95_ms=p95, max_ms=mx, tau_samples=tau,
-                               loss=loss, active=bool(active)))
-    return Health(**h, mode=mode, flags=flags, missed_deadlines=missed, jitter_p99_ms=jitter,
-                  loop_rate_hz=rate, clock_offset_s=offset, edges=tuple(edges))
-
-
-def _decode_timesync_request(h: dict[str, Any], data: bytes) -> TimeSyncRequest:
-    _need(data, HEADER.size + TIMESYNC_BODY.size, "TIMESYNC_REQUEST")
-    peer, t0, t1, t2 = TIMESYNC_BODY.unpack_from(data, HEADER.size)
-    for name, v in (("t1", t1), ("t2", t2)):
-        _finite(f"TIMESYNC_REQUEST.{name}", v)
-        if v != 0.0:
-            raise WireError("range", f"TIMESYNC_REQUEST.{name}={v!r} must be 0 in a request")
-    return TimeSyncRequest(**h, peer=peer, t0=t0)
-
-
-def _decode_timesync_response(h: dict[str, Any], data: bytes) -> TimeSyncResponse:
-    _need(data, HEADER.size + TIMESYNC_BODY.size, "TIMESYNC_RESPONSE")
-    peer, t0, t1, t2 = TIMESYNC_BODY.unpack_from(data, HEADER.size)
-    return TimeSyncResponse(**h, peer=peer, t0=t0, t1=t1, t2=t2)
-
-
-_DECODERS: Final = {
-    Kind.STATE: _decode_state,
-    Kind.MOCAP: _decode_mocap,
-    Kind.CMD: _decode_cmd,
-    Kind.HEALTH: _decode_health,
-    Kind.TIMESYNC_REQUEST: _decode_timesync_request,
-    Kind.TIMESYNC_RESPONSE: _decode_timesync_response,
-}
-
-
 def decode(kind_or_any: KindSpec, data: bytes, *, expected_id: int | None = None,
            now: float | None = None,
            future_tolerance: float = DEFAULT_FUTURE_TOLERANCE_S) -> Message:
@@ -976,7 +1336,8 @@ def decode(kind_or_any: KindSpec, data: bytes, *, expected_id: int | None = None
         data = memoryview(data).tobytes()
     if len(data) < HEADER.size:
         raise WireError("short", f"header needs {HEADER.size} bytes, got {len(data)}")
-    magic, version, kind_raw, sender, seq, send_time = HEADER.unpack_from(data)
+    h = HEADER_LAYOUT.unpack(data, 0)
+    magic, version, kind_raw, sender = h["magic"], h["version"], h["kind"], h["sender"]
     if magic != MAGIC:
         raise WireError("magic", f"header.magic={magic!r}, expected {MAGIC!r}")
     if version != VERSION:
@@ -988,7 +1349,7 @@ def decode(kind_or_any: KindSpec, data: bytes, *, expected_id: int | None = None
         raise WireError("kind", f"header.kind={kind.name}, expected {want.name}")
     if expected_id is not None and sender != expected_id:
         raise WireError("id_mismatch", f"header.sender={sender} but the key says {expected_id}")
-    msg = _DECODERS[kind]({"sender": sender, "seq": seq, "send_time": send_time}, data)
+    msg = _CLASSES[kind]._decode(HEADER_LAYOUT.attributes(h), data)
     msg.validate(now=now, future_tolerance=future_tolerance)
     return msg  # type: ignore[return-value]
 
@@ -1028,3 +1389,80 @@ def safe_decode_detail(kind_or_any: KindSpec, data: bytes, *, expected_id: int |
     if drops is not None:
         drops.record(reason)
     return None, reason, detail
+
+
+# --------------------------------------------------------------------------
+# The layout tables of docs/wire_format.md
+# --------------------------------------------------------------------------
+
+
+def _kinds_table() -> str:
+    rows = [["Value", "Kind", "Total size"], ["0", "reserved (invalid)", "–"]]
+    for kind, layout in LAYOUTS.items():
+        size = HEADER.size + layout.size
+        t = layout.tail
+        rows.append([str(int(kind)), kind.name, str(size) if t is None else
+                     f"{size} + {t.total_text} (max {size + t.item_size * t.max_count})"])
+    return _markdown(rows, right=1)
+
+
+def doc_tables() -> dict[str, str]:
+    """The markdown tables of docs/wire_format.md, by the name of their block there."""
+    return {
+        "header": HEADER_LAYOUT.markdown(0),
+        "kinds": _kinds_table(),
+        "STATE": STATE_LAYOUT.markdown(HEADER.size),
+        "MOCAP": MOCAP_LAYOUT.markdown(HEADER.size),
+        "CMD": CMD_LAYOUT.markdown(HEADER.size),
+        "HEALTH": HEALTH_LAYOUT.markdown(HEADER.size),
+        "EDGE": EDGE_LAYOUT.markdown(0, relative=True),
+        "TIMESYNC": TIMESYNC_RESPONSE_LAYOUT.markdown(HEADER.size),
+    }
+
+
+_DOC_BLOCK: Final = re.compile(r"^<!-- begin wire\.py (\S+) -->\n.*?^<!-- end wire\.py \1 -->$", re.M | re.S)
+
+
+def render_docs(text: str) -> str:
+    """``text`` (docs/wire_format.md) with each generated block, from ``<!-- begin wire.py NAME -->``
+    to ``<!-- end wire.py NAME -->``, holding the current table of :func:`doc_tables`.
+    Raises ValueError for an unknown block or a table without one."""
+    tables, seen = doc_tables(), []
+
+    def block(m: re.Match[str]) -> str:
+        name = m.group(1)
+        if name not in tables:
+            raise ValueError(f"unknown generated block {name!r}")
+        seen.append(name)
+        return f"<!-- begin wire.py {name} -->\n\n{tables[name]}\n\n<!-- end wire.py {name} -->"
+
+    out = _DOC_BLOCK.sub(block, text)
+    if missing := sorted(tables.keys() - set(seen)):
+        raise ValueError(f"no generated block for {', '.join(missing)}")
+    return out
+
+
+def _main(argv: list[str]) -> int:
+    """``python -m companion.wire [--check] docs/wire_format.md``: rewrite the generated
+    tables (with ``--check``: exit 1 if they are not current)."""
+    check = "--check" in argv
+    paths = [a for a in argv if a != "--check"]
+    if len(paths) != 1:
+        print(_main.__doc__, file=sys.stderr)
+        return 2
+    with open(paths[0], encoding="utf-8") as fh:
+        text = fh.read()
+    new = render_docs(text)
+    if new == text:
+        return 0
+    if check:
+        print(f"{paths[0]}: the layout tables are not current; run python -m companion.wire {paths[0]}",
+              file=sys.stderr)
+        return 1
+    with open(paths[0], "w", encoding="utf-8") as fh:
+        fh.write(new)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))

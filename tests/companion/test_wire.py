@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 import threading
@@ -126,6 +127,100 @@ def test_layout_sizes_match_documentation():
     assert wire.HEALTH_BODY.size == 20
     assert wire.EDGE_ENTRY.size == 20
     assert wire.TIMESYNC_BODY.size == 26
+
+
+def golden_messages() -> dict:
+    """One fixed message of each kind (and the variants of CMD and HEALTH) for the golden bytes below."""
+    return {
+        "state": State(sender=0x0102, seq=0x03040506, send_time=NOW, k=123456789, meas_time=NOW - 0.02, dim=3,
+                       position=(1.5, -2.25, 3.0), velocity=(0.1, -0.2, 0.3), mode=FlightMode.FORMATION,
+                       flags=HealthFlag.MOCAP_STALE | HealthFlag.GROUND_LOST),
+        "state_2d": State(sender=3, seq=0, send_time=NOW, k=0, meas_time=NOW, dim=2,
+                          position=(-1.0e4, 1.0e4, 0.0), velocity=(100.0, -100.0, 0.0)),
+        "mocap": Mocap(sender=7, seq=3, send_time=NOW, frame=Frame.OPTITRACK_YUP, meas_time=NOW - 0.005,
+                       position=(0.5, 1.0, 1.25), quaternion=(math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))),
+        "cmd_set_formation": Cmd(sender=0, seq=9, send_time=NOW, command=Command.SET_FORMATION, target=4,
+                                 epoch=NOW + 1.0, arg=-2.5, payload="name: vee\nspacing: 1.5  # größer"),
+        "cmd_start": Cmd(sender=0, seq=10, send_time=NOW, command=Command.START, epoch=NOW + 3.0,
+                         payload="assign=2,1;from=-1.50,-2.00/0.25,-2.00"),
+        "cmd_land": Cmd(sender=0, seq=11, send_time=NOW, command=Command.LAND),
+        "health": Health(sender=7, seq=100, send_time=NOW, mode=FlightMode.HOLD, flags=HealthFlag.DEADLINE_MISSED,
+                         missed_deadlines=4, jitter_p99_ms=0.75, loop_rate_hz=50.0, clock_offset_s=-0.0015,
+                         edges=(EdgeStats(neighbour=3, mean_ms=12.5, p95_ms=20.25, max_ms=41.0, tau_samples=2,
+                                          loss=0.125, active=True),
+                                EdgeStats(neighbour=9, mean_ms=-0.5, p95_ms=1.0, max_ms=2.0, tau_samples=0,
+                                          loss=1.0, active=False))),
+        "health_ground": Health(sender=0, seq=5, send_time=NOW, mode=FlightMode.UNKNOWN),
+        "timesync_request": TimeSyncRequest(sender=7, seq=1, send_time=NOW, peer=0, t0=NOW),
+        "timesync_response": TimeSyncResponse(sender=1, seq=2, send_time=NOW + 0.0002, peer=7, t0=NOW,
+                                              t1=NOW + 0.0001, t2=NOW + 0.0002),
+    }
+
+
+#: golden_messages() as encoded by wire.py before its layouts became field tables: the v1 bytes.
+GOLDEN_HEX = {
+    "state": (
+        "43500101020106050403000000406e55da4115cd5b070000000052b8fe3f6e55da4103000000000000f83f00"
+        "000000000002c000000000000008409a9999999999b93f9a9999999999c9bf333333333333d33f040101"
+    ),
+    "state_2d": (
+        "43500101030000000000000000406e55da410000000000000000000000406e55da4102000000000088c3c000"
+        "0000000088c3400000000000000000000000000000594000000000000059c00000000000000000000000"
+    ),
+    "mocap": (
+        "43500102070003000000000000406e55da410214aeff3f6e55da41000000000000e03f000000000000f03f00"
+        "0000000000f43fcd3b7f669ea0e63f00000000000000000000000000000000cd3b7f669ea0e63f"
+    ),
+    "cmd_set_formation": (
+        "43500103000009000000000000406e55da41050400000040406e55da4100000000000004c022006e616d653a"
+        "207665650a73706163696e673a20312e35202023206772c3b6c39f6572"
+    ),
+    "cmd_start": (
+        "4350010300000a000000000000406e55da410200000000c0406e55da41000000000000000026006173736967"
+        "6e3d322c313b66726f6d3d2d312e35302c2d322e30302f302e32352c2d322e3030"
+    ),
+    "cmd_land": (
+        "4350010300000b000000000000406e55da41030000000000000000f87f00000000000000000000"
+    ),
+    "health": (
+        "43500104070064000000000000406e55da41030400040000000000403f00004842a69bc4ba02030000004841"
+        "0000a24100002442020000003e010900000000bf0000803f00000040000000803f00"
+    ),
+    "health_ground": (
+        "43500104000005000000000000406e55da410000000000000000000000000000000000000000"
+    ),
+    "timesync_request": (
+        "43500105070001000000000000406e55da410000000000406e55da4100000000000000000000000000000000"
+    ),
+    "timesync_response": (
+        "43500106010002000000470300406e55da410700000000406e55da41a30100406e55da41470300406e55da41"
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(GOLDEN_HEX))
+def test_each_kind_encodes_to_its_golden_bytes(name):
+    msg, golden = golden_messages()[name], bytes.fromhex(GOLDEN_HEX[name])
+    assert msg.encode() == golden
+    assert decode(ANY, golden) == msg
+
+
+def test_struct_formats_are_the_v1_ones():
+    formats = [s.format for s in (wire.HEADER, wire.STATE_BODY, wire.MOCAP_BODY, wire.CMD_BODY, wire.HEALTH_BODY,
+                                  wire.EDGE_ENTRY, wire.TIMESYNC_BODY)]
+    assert formats == ["<2sBBHId", "<qdB3d3dBH", "<Bd3d4d", "<BHddH", "<BHIfffB", "<HfffBfB", "<Hddd"]
+    assert wire.TIMESYNC_REQUEST_LAYOUT.struct.format == wire.TIMESYNC_RESPONSE_LAYOUT.struct.format
+
+
+def test_each_message_class_has_the_attributes_of_its_field_table():
+    header = [f.name for f in wire.HEADER_LAYOUT.stored]
+    classes = {Kind(k): cls for k, cls in wire._CLASSES.items()}
+    assert set(classes) == set(Kind) == set(wire.LAYOUTS)
+    for kind, cls in classes.items():
+        layout = cls.LAYOUT
+        tail = [layout.tail.name] if layout.tail else []
+        assert [f.name for f in dataclasses.fields(cls)] == header + [f.name for f in layout.stored] + tail, kind
+    assert [f.name for f in dataclasses.fields(EdgeStats)] == [f.name for f in wire.EDGE_LAYOUT.fields]
 
 
 def test_header_bytes_are_little_endian_at_documented_offsets():
@@ -797,6 +892,39 @@ def _doc_table(after: str) -> list[list[str]]:
         elif seen:
             break
     return rows[1:]  # without the header row
+
+
+def _doc_text() -> str:
+    from pathlib import Path
+
+    return (Path(__file__).resolve().parents[2] / "docs" / "wire_format.md").read_text()
+
+
+def test_the_docs_hold_the_layout_tables_generated_from_the_field_tables():
+    doc = _doc_text()
+    for name, table in wire.doc_tables().items():
+        assert f"<!-- begin wire.py {name} -->\n\n{table}\n\n<!-- end wire.py {name} -->" in doc, (
+            f"docs/wire_format.md: the {name} table is not current; run python -m companion.wire docs/wire_format.md")
+    assert wire.render_docs(doc) == doc
+
+
+def test_the_docs_headings_give_the_sizes_of_the_layouts():
+    doc, h = _doc_text(), wire.HEADER.size
+    assert f"## Common header ({h} bytes)" in doc
+    assert f"## STATE (kind 1, {h + wire.STATE_BODY.size} bytes)" in doc
+    assert f"## MOCAP (kind 2, {h + wire.MOCAP_BODY.size} bytes)" in doc
+    assert f"## CMD (kind 3, {h + wire.CMD_BODY.size} + n bytes)" in doc
+    assert f"## HEALTH (kind 4, {h + wire.HEALTH_BODY.size} + {wire.EDGE_ENTRY.size}·c bytes)" in doc
+    assert f"Edge entry ({wire.EDGE_ENTRY.size} bytes;" in doc
+    assert f"(kinds 5 and 6, {h + wire.TIMESYNC_BODY.size} bytes each)" in doc
+
+
+def test_render_docs_rewrites_a_stale_table_and_refuses_a_missing_one():
+    doc = _doc_text()
+    stale = doc.replace("| 18     | 8    | i64    | k         |", "| 18     | 4    | i32    | k         |")
+    assert stale != doc and wire.render_docs(stale) == doc
+    with pytest.raises(ValueError, match="STATE"):
+        wire.render_docs(doc.replace("<!-- begin wire.py STATE -->", ""))
 
 
 def test_the_documented_flight_modes_are_the_codes_with_their_phases_and_labels():
