@@ -76,7 +76,8 @@ log = logging.getLogger("companion.vehicle.mavsdk")
 
 LINK_TIMEOUT = 1.5  # s without HEARTBEAT or telemetry: the link is lost
 STREAM_HZ = 20.0  # setpoint streaming rate
-PRESTREAM = 1.0  # s of setpoints before OFFBOARD is requested
+PRESTREAM = 1.2  # s of setpoints before OFFBOARD is requested: PX4 wants 1 s as it sees them, and the first one can
+# reach it tens of ms after it was sent on a loaded machine (a test saw the mode command 0.988 s after it)
 LOCAL_POSITION_FRESH = 0.5  # s: LOCAL_POSITION_NED this recent counts as a valid local position
 BATTERY_MIN = 0.3  # preflight: remaining fraction
 COMMAND_TIMEOUT = 10.0  # s: bound on one MAVSDK command (MAVSDK retries and times out itself first)

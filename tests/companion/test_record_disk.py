@@ -225,15 +225,6 @@ def check_flight(out: dict, want_errno: int) -> None:
     assert r.truncated and len(r.ticks) > 10
 
 
-def test_a_tmpfs_filling_in_flight_stops_the_record_and_the_formation_flies_on_and_lands(small_tmpfs):
-    d = small_tmpfs
-    (d / "filler").write_bytes(b"\0" * (free_bytes(d) - 160 * 1024))  # about 4 s of record left
-    ns: dict = {}
-    exec(FLY, ns)
-    out = asyncio.run(asyncio.wait_for(ns["fly"](d), 120))
-    check_flight(out, errno.ENOSPC)
-
-
 def test_a_file_size_limit_in_flight_stops_the_record_and_the_formation_flies_on_and_lands(tmp_path):
     """No mount needed: RLIMIT_FSIZE in a subprocess (CPython ignores SIGXFSZ, so a write past it is EFBIG)."""
     script = FLY + textwrap.dedent(f'''

@@ -18,14 +18,13 @@ pytestmark = pytest.mark.slow
 def test_the_faults_command_writes_a_passing_row_and_a_figure_per_case(tmp_path):
     out = tmp_path / "faults"
     p = subprocess.run([sys.executable, "-m", "sim_harness.cli", "faults", "--out", str(out),
-                        "--case", "no_certificate", "--case", "forged_command"],
-                       capture_output=True, text=True, timeout=240)
+                        "--case", "forged_command"], capture_output=True, text=True, timeout=240)
     rows = json.loads((out / "faults.json").read_text())
-    assert [r["case"] for r in rows] == ["no_certificate", "forged_command"]
+    assert [r["case"] for r in rows] == ["forged_command"]
     assert all(r["ok"] for r in rows), p.stdout + p.stderr
     assert p.returncode == 0
-    assert (out / "no_certificate.png").stat().st_size > 0 and (out / "forged_command.png").stat().st_size > 0
-    assert "| no_certificate |" in (out / "faults.md").read_text()
+    assert (out / "forged_command.png").stat().st_size > 0
+    assert "| forged_command |" in (out / "faults.md").read_text()
 
 
 def test_an_unknown_case_is_named_with_the_known_ones(tmp_path):

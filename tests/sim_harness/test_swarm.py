@@ -81,7 +81,9 @@ def fly_through_a_router_kill(swarm: Swarm, victim: int, sig=signal.SIGKILL, bef
     return t_kill, listener
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGSTOP], ids=["killed", "hung"])
+# a hung router (SIGSTOP: its links stay open and forward nothing) is the harder case; a killed one is
+# `sim-harness faults --case router_failover`
+@pytest.mark.parametrize("sig", [signal.SIGSTOP], ids=["hung"])
 def test_losing_a_router_leaves_peer_daemons_hearing_each_other(two_router_swarm, sig):
     s = two_router_swarm()
     t_kill, listener = fly_through_a_router_kill(s, victim=0, sig=sig)  # the first router in every connect list
