@@ -508,6 +508,11 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except SecurityError as exc:  # a missing, foreign or expired key file: the message names it
         return _err(str(exc))
+    except BrokenPipeError:  # output piped into a reader that stopped (`| head`): no traceback
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":  # pragma: no cover

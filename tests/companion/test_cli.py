@@ -395,3 +395,12 @@ def test_every_example_config_passes_the_start_up_check_and_starts(path, capsys,
     assert rc == 0, err
     ((_cfg, _id, kw),) = no_flight
     assert kw["forced"] == []
+
+
+def test_output_piped_into_a_reader_that_stops_ends_without_a_traceback():
+    import subprocess
+    import sys
+
+    p = subprocess.run(f"{sys.executable} -m companion.cli config schema | head -c 10", shell=True,
+                       capture_output=True, text=True, timeout=60)
+    assert p.stdout == '{\n  "$defs'[:10] and "Traceback" not in p.stderr
