@@ -60,6 +60,7 @@ HOLD_I_MAX = 0.3  # m/s: the most the hover's integral term (and its velocity-bi
 HOLD_BIAS_TAU = 0.1  # s: low-pass of the autopilot's velocity-estimate bias the hover corrects
 GROUND_ID = 0  # the ground station's sender id
 GROUND_Z_MAX = 1.5  # m: a ground level measured beyond this before take-off is not trusted
+PEER_START_GRACE = 2.0  # s after entering FORMATION before a peer still out of it makes this agent hover (PeerHold)
 _REFUSED = {  # security.CommandVerifier's reasons, for the log
     "unsigned": "not signed",
     "bad_signature": "the signature is not the ground's",
@@ -852,10 +853,11 @@ class Daemon:
         """PeerHold while the formation is under way and any agent (not only a graph neighbour: a collision is
         with anyone) is in the air out of formation, or went silent after it was last heard in the air: the
         moving shape would carry this agent into it (issue 8). Not before the epoch (until then the formation
-        holds still), nor within a neighbour timeout of the START (the peers' FORMATION state is on its way),
+        holds still), nor within PEER_START_GRACE of the START (the peers' FORMATION state is on its way: on a
+        loaded machine a peer took the same START more than the 0.5 s neighbour timeout later, and both hovered),
         nor with the network down (NetworkLost holds and lands)."""
         if (self.sm.phase != S.Phase.FORMATION or self.k0 is None or k < self.k0 or self._network_down
-                or now - self.sm.since < self.cfg.safety.neighbour_timeout):
+                or now - self.sm.since < max(self.cfg.safety.neighbour_timeout, PEER_START_GRACE)):
             return
         held = self.neighbours.out_of_formation(now)
         if held:

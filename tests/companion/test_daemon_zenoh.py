@@ -49,7 +49,8 @@ def test_measured_tau_matches_an_injected_delay_over_zenoh():
                 await f.formation()
                 await asyncio.sleep(2.0)
                 link = f.daemons[1].neighbours.links[2]
-                assert np.median(np.array(link.delays)[-20:]) == pytest.approx(0.1, abs=0.01)
+                # the injected 100 ms plus loopback zenoh: a few ms, 12 ms on a loaded CI run
+                assert np.median(np.array(link.delays)[-20:]) == pytest.approx(0.1, abs=0.02)
                 k = f.daemons[1].clock.k_now()
                 assert k - link.newest_at(k).k in (2, 3)
                 fast = f.daemons[1].neighbours.links[4]

@@ -89,8 +89,11 @@ def test_losing_a_router_leaves_peer_daemons_hearing_each_other(two_router_swarm
     t_kill, listener = fly_through_a_router_kill(s, victim=0, sig=sig)  # the first router in every connect list
     for i in s.agents:
         transitions = daemon_log_facts(s.out / f"agent{i}.log")["transitions"]
-        assert [t.split(":")[0] for t in transitions[-3:]] == ["FORMATION -> LANDING", "LANDING -> LANDED",
-                                                              "LANDED -> CONNECTED"], transitions
+        tail = [t.split(":")[0] for t in transitions[-3:]]
+        # SIGTERM reaches the daemons one after the other: the last may see the first land and hover (PeerHold)
+        assert tail[0] in ("FORMATION -> LANDING", "HOVER -> LANDING"), transitions
+        assert tail[1:] == ["LANDING -> LANDED", "LANDED -> CONNECTED"], transitions
+        assert all("PeerHold" in t and "LANDING" in t for t in transitions if t.startswith("FORMATION -> HOVER"))
         assert not [t for t in transitions if "HOLD" in t or "Network" in t], transitions
         log = (s.out / f"agent{i}.log").read_text()
         assert "lost: nothing heard for" not in log and "the network or the router is down" not in log
