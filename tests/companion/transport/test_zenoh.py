@@ -509,16 +509,21 @@ def test_a_latest_subscription_coalesces_a_flood_per_key_and_keeps_the_newest():
             await asyncio.sleep(0.2)
             calls.clear()
             received0 = b.stats.get("received", 0)
-            for i in range(5000):  # as fast as zenoh takes them; the loop does not run meanwhile
-                a.publish(keys.state(PREFIX, 1), b"%d" % i)
-            last, stable_since, deadline = -1, time.monotonic(), time.monotonic() + 20
-            while time.monotonic() < deadline and time.monotonic() - stable_since < 0.5:  # until arrivals stop
-                n = b.stats.get("received", 0)
-                if n != last:
-                    last, stable_since = n, time.monotonic()
-                time.sleep(0.02)
-            arrived = last - received0
-            assert arrived > 1000  # loopback drops only under congestion
+            i = 0
+            for _burst in range(10):  # the loop does not run meanwhile
+                for _ in range(5000):  # as fast as zenoh takes them (DROP: a loaded machine drops most)
+                    a.publish(keys.state(PREFIX, 1), b"%d" % i)
+                    i += 1
+                last, stable_since, deadline = -1, time.monotonic(), time.monotonic() + 20
+                while time.monotonic() < deadline and time.monotonic() - stable_since < 0.5:  # until arrivals stop
+                    n = b.stats.get("received", 0)
+                    if n != last:
+                        last, stable_since = n, time.monotonic()
+                    time.sleep(0.02)
+                arrived = last - received0
+                if arrived > 4 * LATEST_BACKLOG:  # enough past the backlog to coalesce (a loaded CI run: 90 of 5000)
+                    break
+            assert arrived > 4 * LATEST_BACKLOG
             await asyncio.sleep(0.2)  # now the loop runs what waited for it
             assert len(calls) <= LATEST_BACKLOG + 1  # not one loop call per sample
             assert int(calls[-1]) == max(int(c) for c in calls)  # the newest is handed on last
