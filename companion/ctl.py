@@ -256,6 +256,15 @@ async def watch(cfg: SwarmConfig, seconds: float | None, connect=None, live: boo
     return view
 
 
+def _refused(msg: str, force: bool) -> bool:
+    """Print why a START is refused and return True; with --force, print a warning and return False."""
+    if not force:
+        print(f"companion: start refused: {msg} (--force starts anyway)", file=sys.stderr)
+        return True
+    print(f"companion: warning: {msg}; starting anyway (--force)", file=sys.stderr)
+    return False
+
+
 def _start_plan(args, cfg: SwarmConfig, connect) -> EntryPlan | None | int:
     """Listen to the agents and plan the way in; an exit status when the start is refused."""
     force = getattr(args, "force", False)
@@ -265,10 +274,8 @@ def _start_plan(args, cfg: SwarmConfig, connect) -> EntryPlan | None | int:
         msg = (f"agent(s) {', '.join(map(str, unsynced))} report CLOCK_UNSYNCED: their clock is off the swarm's by "
                f"more than safety.clock_offset_max = {cfg.safety.clock_offset_max:g} s, so they would refuse the "
                f"START and the others would fly around them; fix their time sync (chrony) first")
-        if not force:
-            print(f"companion: start refused: {msg} (--force starts anyway)", file=sys.stderr)
+        if _refused(msg, force):
             return 1
-        print(f"companion: warning: {msg}; starting anyway (--force)", file=sys.stderr)
     try:
         plan = plan_entry(cfg, {j: s.position for j, (s, _) in view.states.items()}, args.target)
     except ValueError as exc:
@@ -284,10 +291,8 @@ def _start_plan(args, cfg: SwarmConfig, connect) -> EntryPlan | None | int:
         msg = (f"flying straight in from where they hover to their slots, agents {c.i + 1} and {c.j + 1} come "
                f"within {c.distance:.2f} m of each other ({c.s:.0%} of the way in), closer than "
                f"safety.min_separation = {sep:g} m; {how}, or move them")
-        if not force:
-            print(f"companion: start refused: {msg} (--force starts anyway)", file=sys.stderr)
+        if _refused(msg, force):
             return 1
-        print(f"companion: warning: {msg}; starting anyway (--force)", file=sys.stderr)
     return plan
 
 

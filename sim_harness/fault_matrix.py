@@ -74,21 +74,6 @@ class Observer:
                 with contextlib.suppress(asyncio.TimeoutError):
                     await asyncio.wait_for(stop.wait(), 0.1)
 
-    def modes(self, t0: float, t1: float = float("inf")) -> dict[int, set[str]]:
-        out: dict[int, set[str]] = {}
-        for t, snap in self.snapshots:
-            if t0 <= t <= t1:
-                for j, (m, _) in snap.items():
-                    out.setdefault(j, set()).add(m)
-        return out
-
-    def last_modes(self) -> dict[int, str]:
-        out: dict[int, str] = {}
-        for _, snap in self.snapshots:
-            for j, (m, _) in snap.items():
-                out[j] = m
-        return out
-
     def min_distance(self, t0: float, t1: float = float("inf")) -> float:
         """The least horizontal distance between two flying agents in [t0, t1] (inf when fewer than two fly)."""
         best = float("inf")
@@ -168,8 +153,8 @@ class Case:
     swarm_kw: dict = field(default_factory=dict)  # for Swarm(): routers, mode
 
 
-def _fmt_modes(m: dict[int, set[str]] | dict[int, str]) -> str:
-    return "; ".join(f"{j}: {'/'.join(sorted(v)) if isinstance(v, set) else v}" for j, v in sorted(m.items()))
+def _fmt_modes(m: dict[int, str]) -> str:
+    return "; ".join(f"{j}: {v}" for j, v in sorted(m.items()))
 
 
 async def _no_cert(ctx: Ctx) -> None:
@@ -245,7 +230,8 @@ def _refusals(ctx: Ctx, text: str) -> int:
     return sum((ctx.swarm.out / f"agent{j}.log").read_text(errors="replace").count(text) for j in ctx.ids)
 
 
-def _check_forged_commands(ctx: Ctx) -> tuple[bool, str]:
+def _check_commands_refused(ctx: Ctx) -> tuple[bool, str]:
+    """Every agent refused what came in (logged) and stayed in FORMATION."""
     ok, seen = _stays_in_formation(ctx)
     n = _refusals(ctx, "command refused")
     return ok and n >= len(ctx.ids), f"'command refused' logged {n} times; {seen}"
@@ -264,12 +250,6 @@ async def _replayed_command(ctx: Ctx) -> None:
         for data in [land] + ctx.obs.commands[:1]:
             tr.publish(keys.cmd(ctx.prefix), data)
             await asyncio.sleep(0.2)
-
-
-def _check_replayed(ctx: Ctx) -> tuple[bool, str]:
-    ok, seen = _stays_in_formation(ctx)
-    n = _refusals(ctx, "command refused")
-    return ok and n >= len(ctx.ids), f"'command refused' logged {n} times; {seen}"
 
 
 async def _kill_agent(ctx: Ctx) -> None:
@@ -335,12 +315,17 @@ def _check_router(ctx: Ctx) -> tuple[bool, str]:
     return ok, f"held (network/ground lost): {held}; landed after the hold: {landed}"
 
 
-async def _mocap_off(ctx: Ctx) -> None:
-    tr = _transport(ctx.swarm.load(), ctx.swarm.connect())
-    async with tr:
-        await asyncio.sleep(0.5)
-        tr.publish(keys.sim_fault(ctx.prefix, 2), b"mocap_off")
-        await asyncio.sleep(0.2)
+def _sim_fault(name: str, agent: int = 2) -> Callable[[Ctx], Awaitable[None]]:
+    """Inject the simulator fault ``name`` (Daemon._on_sim_fault) into ``agent``'s daemon."""
+
+    async def inject(ctx: Ctx) -> None:
+        tr = _transport(ctx.swarm.load(), ctx.swarm.connect())
+        async with tr:
+            await asyncio.sleep(0.5)
+            tr.publish(keys.sim_fault(ctx.prefix, agent), name.encode())
+            await asyncio.sleep(0.2)
+
+    return inject
 
 
 def _check_one_down(ctx: Ctx, j: int = 2, lands: bool = True) -> tuple[bool, str]:
@@ -348,14 +333,6 @@ def _check_one_down(ctx: Ctx, j: int = 2, lands: bool = True) -> tuple[bool, str
     ok_own = own[:1] == ["HOLD"] and (("FAILSAFE_LAND" in own) if lands else True)
     ok, seen = _others_hover(ctx, j)
     return ok and ok_own, f"agent {j}: {' -> '.join(own) or 'no change'}; {seen}"
-
-
-async def _stall(ctx: Ctx) -> None:
-    tr = _transport(ctx.swarm.load(), ctx.swarm.connect())
-    async with tr:
-        await asyncio.sleep(0.5)
-        tr.publish(keys.sim_fault(ctx.prefix, 2), b"stall")
-        await asyncio.sleep(0.2)
 
 
 def _check_stall(ctx: Ctx) -> tuple[bool, str]:
@@ -429,9 +406,9 @@ CASES: list[Case] = [
     Case("forged_state", "drone 3's certificate publishes agent 2's state 3 m off for 3 s",
          "refused by access control; the swarm keeps flying", _forged_state, _check_forged_state, observe=5.0),
     Case("forged_command", "unsigned KILL and a KILL signed by a drone's key on the command key",
-         "refused (signature); the swarm keeps flying", _forged_commands, _check_forged_commands, observe=4.0),
+         "refused (signature); the swarm keeps flying", _forged_commands, _check_commands_refused, observe=4.0),
     Case("replayed_command", "a LAND signed 5 s ago, and the START replayed",
-         "refused (stale, replayed); the swarm keeps flying", _replayed_command, _check_replayed, observe=4.0),
+         "refused (stale, replayed); the swarm keeps flying", _replayed_command, _check_commands_refused, observe=4.0),
     Case("neighbour_killed", "SIGKILL of the last agent's daemon (its vehicle left where it was)",
          "the others log it and hover where they are (PeerHold: nobody knows where it is); nobody lands",
          _kill_agent, _check_kill_agent, observe=5.0),
@@ -445,11 +422,11 @@ CASES: list[Case] = [
          "every agent holds after safety.ground_timeout (2 s), lands after ground_land_after (4 s)",
          _stop_ground, _check_ground, observe=8.0, configure=_short_ground_land),
     Case("mocap_lost", "agent 2's mocap stops",
-         "agent 2 holds, then lands; the others hover where they are (PeerHold); separation kept", _mocap_off,
+         "agent 2 holds, then lands; the others hover where they are (PeerHold); separation kept", _sim_fault("mocap_off"),
          _check_one_down, observe=8.0),
     Case("stalled_agent", "agent 2's loop blocks for 1 s",
          "agent 2 holds (watchdog), then lands after hold_before_land; the others hover where they are; "
-         "separation kept", _stall,
+         "separation kept", _sim_fault("stall"),
          _check_stall, observe=5.0),
     Case("clock_skew", "the last agent's clock runs 0.3 s off; START sent anyway",
          "it refuses START and raises CLOCK_UNSYNCED; the others hover with it instead of flying into it; "
