@@ -3,6 +3,7 @@
 import asyncio
 import logging
 import math
+import re
 import time
 
 import numpy as np
@@ -620,7 +621,9 @@ def test_an_agent_whose_clock_is_off_the_swarms_refuses_start_and_the_others_tak
             assert f.daemons[3].drops.as_dict().get("clock_skew", 0) >= 1
     with caplog.at_level("WARNING", logger="companion"):
         run(go())
-    assert any("START refused: this agent's clock is +0.300 s off" in r.getMessage() for r in caplog.records)
+    refused = [float(m.group(1)) for r in caplog.records
+               if (m := re.search(r"START refused: this agent's clock is ([+-]\d+\.\d+) s off", r.getMessage()))]
+    assert refused and refused[0] == pytest.approx(0.3, abs=0.01)  # the skew estimate's own tolerance, as above
 
 
 # ------------------------------------------------------------------ untrusted input (issue 8), handlers called directly
