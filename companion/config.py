@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
 from .models.multirotor import MultirotorParams
 
@@ -43,6 +43,14 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 AgentId = Annotated[int, Field(ge=1, le=65535)]
+
+
+def _yaml_off(value: Any) -> Any:
+    """YAML 1.1 reads a bare ``off`` (also ``no``, ``false``) as false: take it as the word meant."""
+    return "off" if value is False else value
+
+
+ClockSyncCheck = Annotated[Literal["auto", "chrony", "adjtimex", "off"], BeforeValidator(_yaml_off)]
 
 
 # ----------------------------------------------------------------- control
@@ -284,6 +292,13 @@ class SafetyConfig(Strict):
         0.05, description="clock-offset samples whose round trip is longer are rejected, never used (s): they bound "
                           "the offset only to +- half of it, and long round trips come from queueing, when the two "
                           "legs are most asymmetric")
+    clock_sync_check: ClockSyncCheck = Field(
+        "auto", description="where this agent reads how good its own system clock is (companion/timequality.py, "
+                            "every 10 s): chrony: 'chronyc -c tracking'; adjtimex: the kernel's NTP state; auto: "
+                            "chrony when chronyc is installed, else adjtimex, reported but never refused; off: no "
+                            "check (benches). START is refused (CLOCK_UNSYNCED) while the source says not "
+                            "synchronised, or puts the clock off true time by more than clock_offset_max (chrony: "
+                            "its error bound too); with chrony or adjtimex named, also while it cannot be read")
 
 
 class TransportConfig(Strict):
@@ -621,6 +636,12 @@ def _check_bridge(b: MocapBridgeConfig) -> list[tuple[tuple, str]]:
             errs.append((path + ("origin",), f"latitude must be in [-90, 90] and longitude in [-180, 180] degrees, "
                                              f"got {b.origin[0]:g}, {b.origin[1]:g}"))
     return errs
+
+
+def formation_problems(f, n: int, d: int) -> list[str]:
+    """What is wrong with a formation section ``f`` for n agents in d axes, one message per problem
+    (empty: it can be flown). The daemon checks a SET_FORMATION from the ground with it."""
+    return [m for _, m in _check_formation(f, n, d, ("formation",))]
 
 
 def _check_formation(f, n: int, d: int, path: tuple) -> list[tuple[tuple, str]]:
