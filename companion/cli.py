@@ -390,6 +390,12 @@ def cmd_mocap_bridge(args) -> int:
     return run_bridge(cfg, source=args.source, duration=args.duration, connect=args.connect, stats_path=args.stats)
 
 
+def cmd_ground(args) -> int:
+    from .groundstation import main as ground_main
+
+    return ground_main(args)
+
+
 def cmd_plot(args) -> int:
     from .plot import main as plot_main
 
@@ -456,6 +462,23 @@ def build_parser() -> argparse.ArgumentParser:
     mb.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGTERM)")
     mb.add_argument("--stats", metavar="FILE", help="write the exit statistics as JSON")
     mb.set_defaults(func=cmd_mocap_bridge)
+    gr = sub.add_parser("ground", help="the ground station in one command: router(s), mocap bridge and live view "
+                                       "as supervised children, a time-sync check, what to run next")
+    gr.add_argument("--config", required=True, metavar="FILE")
+    gr.add_argument("--no-router", action="store_true", help="start no router: use the one already running "
+                                                             "(companion-router.service)")
+    gr.add_argument("--no-bridge", action="store_true", help="start no mocap bridge")
+    gr.add_argument("--no-view", action="store_true", help="start no live view")
+    gr.add_argument("--view-port", type=int, default=8765, metavar="PORT",
+                    help="the live view's Foxglove WebSocket port (default 8765)")
+    gr.add_argument("--view-host", default="127.0.0.1", metavar="ADDR",
+                    help="the live view's address (default 127.0.0.1; 0.0.0.0: every interface, no authentication)")
+    gr.add_argument("--log-dir", default="ground-logs", metavar="DIR",
+                    help="the children's logs and ground.log (default ./ground-logs)")
+    gr.add_argument("--wait", type=float, default=3.0, metavar="S",
+                    help="seconds to listen to the swarm for the time-sync check (default 3)")
+    gr.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    gr.set_defaults(func=cmd_ground)
     ky = sub.add_parser("keys", help="the swarm's certificates (mutual TLS, access control, signed commands)")
     ksub = ky.add_subparsers(dest="keys_command", metavar="ACTION", required=True)
     ki = ksub.add_parser("init", help="create the swarm CA, a key + certificate per drone, ground, router and "
@@ -492,6 +515,11 @@ def cmd_keys_init(args) -> int:
     return 0
 
 
+#: packages of the optional extras (pyproject.toml) -> the extra a command that needs one asks for
+OPTIONAL = {"rich": "ground", "matplotlib": "ground", "pymavlink": "ground", "motioncapture": "ground",
+            "foxglove": "view", "scipy": "sim"}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -508,6 +536,13 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except SecurityError as exc:  # a missing, foreign or expired key file: the message names it
         return _err(str(exc))
+    except ModuleNotFoundError as exc:  # a ground or sim tool on a drone's install: say which extra has it
+        package = (exc.name or "").split(".")[0]
+        if package not in OPTIONAL:
+            raise
+        extra = OPTIONAL[package]
+        return _err(f"this command needs {package}, which a drone's install leaves out: "
+                    f"pip install 'companion[{extra}]'")
     except BrokenPipeError:  # output piped into a reader that stopped (`| head`): no traceback
         import os
 

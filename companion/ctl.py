@@ -205,25 +205,26 @@ class SwarmView:
 
         now = time.time()
         t = Table(title=f"swarm {self.cfg.swarm}: {len(self.states)}/{self.cfg.n} agents heard")
-        for col in ("agent", "mode", "k", "age ms", "position", "edges (id: mean/p95 ms, tau, loss)", "flags"):
+        for col in ("agent", "mode", "k", "age ms", "position", "clock ms", "edges (id: mean/p95 ms, tau, loss)",
+                    "flags"):
             t.add_column(col)
         for a in self.cfg.agents:
             st = self.states.get(a.id)
             hl = self.health.get(a.id)
             if st is None:
-                t.add_row(str(a.id), "[red]not heard[/red]", "", "", "", "", "")
+                t.add_row(str(a.id), "[red]not heard[/red]", "", "", "", "", "", "")
                 continue
             s, recv = st
-            edges = ""
-            flags = ""
+            edges = flags = clock = ""
             if hl is not None:
                 h = hl[0]
                 edges = " ".join(f"{e.neighbour}:{e.mean_ms:.0f}/{e.p95_ms:.0f},{e.tau_samples},{e.loss:.0%}"
                                  + ("" if e.active else "*") for e in h.edges)
                 flags = str(h.flags.name or "") if h.flags else ""
+                clock = f"{h.clock_offset_s * 1e3:+.1f}"  # the peer clock furthest off this agent's
             pos = ", ".join(f"{x:+.2f}" for x in s.position[: self.cfg.axes])
-            t.add_row(str(a.id), mode_label(s.mode, markup=True), str(s.k), f"{(now - recv) * 1e3:.0f}", pos, edges,
-                      flags)
+            t.add_row(str(a.id), mode_label(s.mode, markup=True), str(s.k), f"{(now - recv) * 1e3:.0f}", pos, clock,
+                      edges, flags)
         df = self.formation_error()
         t.caption = f"Df = {df:.3f}" if df is not None else "Df: needs every agent in FORMATION and a START seen"
         return t
@@ -271,9 +272,13 @@ def _start_plan(args, cfg: SwarmConfig, connect) -> EntryPlan | None | int:
     view = asyncio.run(watch(cfg, args.wait, connect))
     unsynced = sorted(j for j, (h, _) in view.health.items() if h.flags & wire.HealthFlag.CLOCK_UNSYNCED)
     if unsynced:
-        msg = (f"agent(s) {', '.join(map(str, unsynced))} report CLOCK_UNSYNCED: their clock is off the swarm's by "
-               f"more than safety.clock_offset_max = {cfg.safety.clock_offset_max:g} s, so they would refuse the "
-               f"START and the others would fly around them; fix their time sync (chrony) first")
+        which = ", ".join(f"{j} (peer clock up to {view.health[j][0].clock_offset_s * 1e3:+.1f} ms off)"
+                          for j in unsynced)
+        msg = (f"agent(s) {which} report CLOCK_UNSYNCED: a peer's clock is off theirs by more than "
+               f"safety.clock_offset_warn = {cfg.safety.clock_offset_warn:g} s, or their own time sync (chrony) is "
+               f"unsynchronised or off by more than safety.clock_offset_max = {cfg.safety.clock_offset_max:g} s "
+               f"(their log says which); they would refuse the START and the others would fly around them: fix "
+               f"their time sync first")
         if _refused(msg, force):
             return 1
     try:

@@ -50,6 +50,7 @@ heard (a collision is with anyone, not only with a neighbour):
 
 from __future__ import annotations
 
+import asyncio
 import math
 from collections import deque
 from collections.abc import Mapping
@@ -363,3 +364,21 @@ class NeighbourTable:
 
     def stats(self, k_now: int, active: set[int]) -> list[EdgeStats]:
         return [l.stats(self.T, k_now, j in active) for j, l in sorted(self.links.items())]
+
+
+async def gather(table: NeighbourTable, want, k: int, deadline: float, now, arrived: asyncio.Event) -> None:
+    """Wait, at most until ``deadline`` (t_k + gather), for each agent in ``want`` to have sent its sample
+    k (with delays.inject, k - tau_ij: the sample each edge will use). ``arrived`` is set by the receiver
+    on every STATE taken."""
+    inject = table.inject or {}
+    want = [j for j in want if j in table.links]
+    while want:
+        want = [j for j in want if table.links[j].latest is None or table.links[j].latest.k < k - inject.get(j, 0)]
+        remaining = deadline - now()
+        if not want or remaining <= 0:
+            return
+        arrived.clear()
+        try:
+            await asyncio.wait_for(arrived.wait(), remaining)
+        except asyncio.TimeoutError:
+            return

@@ -54,7 +54,7 @@ from . import __version__
 
 __all__ = [
     "CHANNELS", "EVENT_TOPIC", "FORMAT", "HEALTH_TOPIC", "TICK_TOPIC",
-    "FlightRecorder", "Record", "RecordError", "prune_records", "read_record", "record_path",
+    "FlightRecorder", "Record", "RecordError", "open_flight_record", "prune_records", "read_record", "record_path",
 ]
 
 log = logging.getLogger("companion.record")
@@ -763,3 +763,22 @@ def read_record(path: str | os.PathLike) -> Record:
             rec.truncated, rec.stop_reason = True, "no footer"
     return rec
 
+
+
+def open_flight_record(cfg, agent_id: int, config_text: str | None = None, now: float | None = None
+                       ) -> FlightRecorder:
+    """The daemon's record for this flight under ``logging.record_dir``, after deleting this swarm's oldest
+    records beyond the configured caps (records that cannot fill the disk: docs/record.md). A record_dir that
+    cannot be created is logged as an error: the recorder then fails on its own, and the daemon flies."""
+    record_dir = Path(cfg.logging.record_dir)
+    try:
+        record_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # fly without a record rather than not at all; say so loudly
+        log.error("cannot create record_dir %s: %s", record_dir, exc)
+    path = record_path(record_dir, cfg.swarm, agent_id, time.time() if now is None else now)
+    lc = cfg.logging
+    prune_records(record_dir, cfg.swarm, keep=[path], max_total_mb=lc.record_max_total_mb,
+                  max_age_days=lc.record_max_age_days, min_free_mb=lc.record_min_free_mb,
+                  keep_active=lc.record_keep_active)
+    return FlightRecorder(path, agent_id=agent_id, swarm=cfg.swarm, T=cfg.T, axes=cfg.axes, metadata={},
+                          config_text=config_text)

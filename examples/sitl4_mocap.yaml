@@ -50,6 +50,7 @@ safety:
   max_acceleration: 3.0
   geofence: {min: [-5.0, -5.0, 0.0], max: [5.0, 5.0, 3.0]}
   min_separation: 0.3
+  watchdog_timeout: 0.5  # s: four SIH + four daemons on 2 cores starve every loop 0.2-0.33 s at once; a Pi keeps 0.2
 
 vehicle:
   takeoff_altitude: 1.2

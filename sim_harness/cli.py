@@ -313,7 +313,13 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "duration", None) is not None and not args.duration > 0:
         print("sim-harness: error: --duration must be > 0 seconds", file=sys.stderr)
         return 2
-    return args.func(args)
+    try:
+        return args.func(args)
+    except ModuleNotFoundError as exc:  # a drone's install (pip install companion) has no simulator extras
+        if (exc.name or "").split(".")[0] not in ("rich", "matplotlib", "pymavlink", "scipy"):
+            raise
+        print(f"sim-harness: error: it needs {exc.name}: pip install 'companion[sim]'", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

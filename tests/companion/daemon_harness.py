@@ -65,7 +65,7 @@ class Fleet:
 
     async def __aexit__(self, *exc):
         for d in self.daemons.values():
-            d._exit.set()
+            d.exit_now.set()
         await asyncio.wait_for(asyncio.gather(*self.tasks.values(), return_exceptions=True), 10)
         await self.ground.close()
 
@@ -112,8 +112,8 @@ class Fleet:
     def formation_error(self) -> float:
         """Df of the true vehicle states against h at the current formation sample."""
         d0 = self.daemons[self.ids[0]]
-        kappa = d0.clock.k_now() - d0.k0
-        h = sample(d0.formation, [kappa], self.cfg.T)
+        kappa = d0.clock.k_now() - d0.ctrl.k0
+        h = sample(d0.ctrl.formation, [kappa], self.cfg.T)
         total = 0.0
         for i, d in self.daemons.items():
             st = d.vehicle.state()
@@ -121,7 +121,7 @@ class Fleet:
             p = pose.position if pose is not None else st.position
             v = pose.velocity if pose is not None and pose.velocity is not None else st.velocity
             dim = self.cfg.axes
-            m = d.slot  # its formation slot (i - 1 unless START assigned slots)
+            m = d.ctrl.slot  # its formation slot (i - 1 unless START assigned slots)
             total += float(np.sum((p[:dim] - h.hp[0, m]) ** 2) + np.sum((v[:dim] - h.hv[0, m]) ** 2))
         return total ** 0.5
 

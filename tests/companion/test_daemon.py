@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from companion import keys, wire
+from companion import keys, runtime, wire
 from companion.vehicle.base import AutopilotMode
 from companion.transport.memory import MemoryBus
 from tests.companion.daemon_harness import Fleet, make_config, sim_vehicle
@@ -42,7 +42,7 @@ def test_four_daemons_take_off_fly_the_formation_and_land():
             await asyncio.sleep(8.0)
             assert f.formation_error() < 0.1 * df0
             d1 = f.daemons[1]
-            edges = d1.neighbours.edges(d1.clock.k_now() - 1, d1._in_neighbours(d1.clock.k_now() - 1 - d1.k0),
+            edges = d1.neighbours.edges(d1.clock.k_now() - 1, d1.ctrl.in_neighbours(d1.clock.k_now() - 1 - d1.ctrl.k0),
                                         time.time())
             assert edges and all(e.used for e in edges)
             f.cmd(wire.Command.LAND)
@@ -63,11 +63,12 @@ def test_measured_tau_matches_an_injected_delay():
             d1 = f.daemons[1]
             link = d1.neighbours.links[2]
             delays = np.array(link.delays)[-20:]
-            assert np.median(delays) == pytest.approx(0.1, abs=0.005)
+            # the link's 100 ms, plus what the loop that delivers it (four daemons in one process) runs late
+            assert 0.0995 <= np.median(delays) <= 0.12
             k = d1.clock.k_now()
             taus = [k - link.newest_at(k).k for _ in range(1)]
             stats = link.stats(cfg.T, k, True)
-            assert stats.mean_ms == pytest.approx(100, abs=10)
+            assert 99.5 <= stats.mean_ms <= 125
             assert taus[0] in (2, 3)  # 100 ms = 2 samples, +1 between ticks until the gather window of the next
             undelayed = d1.neighbours.links[4]
             assert np.median(np.array(undelayed.delays)[-20:]) < 0.01
@@ -283,7 +284,7 @@ def test_shutdown_in_the_air_lands_before_exiting():
         task = asyncio.create_task(d.run())
         await f.until(lambda: d.stats.ticks > 2, 5)
         await f.takeoff()
-        d._on_signal()
+        runtime.on_signal(d)
         await f.until_phase("LANDING", 2)
         code = await asyncio.wait_for(task, 15)
         assert code == 0
@@ -300,10 +301,10 @@ def test_set_formation_blends_into_the_new_shape():
             f.cmd(wire.Command.SET_FORMATION, epoch=time.time() + 0.2, payload="{type: polygon, radius: 1.5, rotation_rate: 0.5}")
             await asyncio.sleep(5.0)
             d1 = f.daemons[1]
-            kappa = d1.clock.k_now() - d1.k0
+            kappa = d1.clock.k_now() - d1.ctrl.k0
             from companion.core.formation import polygon, sample
             want = sample(polygon(4, 1.5, rotation_rate=0.5), [kappa], cfg.T).hp[0]
-            got = sample(d1.formation, [kappa], cfg.T).hp[0]
+            got = sample(d1.ctrl.formation, [kappa], cfg.T).hp[0]
             np.testing.assert_allclose(got, want, atol=1e-9)
             assert set(f.phases().values()) == {"FORMATION"}
             assert f.formation_error() < 0.5
@@ -313,10 +314,10 @@ def test_set_formation_blends_into_the_new_shape():
 def test_bad_set_formation_is_rejected_and_the_formation_kept():
     async def go():
         async with Fleet(make_config(), ids=[1]) as f:
-            before = f.daemons[1].formation
+            before = f.daemons[1].ctrl.formation
             f.cmd(wire.Command.SET_FORMATION, payload="{type: offsets, offsets: [[0, 0]]}")
             await asyncio.sleep(0.3)
-            assert f.daemons[1].formation is before
+            assert f.daemons[1].ctrl.formation is before
     run(go())
 
 
@@ -328,10 +329,10 @@ def test_a_peer_clock_offset_is_measured_and_warned_about(caplog):
         f.daemons[2] = type(f.daemons[1])(cfg, 2, transport=bus.transport("agent2b"),
                                           clock=lambda: time.time() + 0.03)
         async with f:
-            await f.until(lambda: 2 in f.daemons[1].sync.offsets(), 6, "offset estimate")
-            offset, delay, _ = f.daemons[1].sync.offsets()[2]
+            await f.until(lambda: 2 in f.daemons[1].clocks.sync.offsets(), 6, "offset estimate")
+            offset, delay, _ = f.daemons[1].clocks.sync.offsets()[2]
             assert offset == pytest.approx(0.03, abs=0.003)
-            assert f.daemons[1]._worst_offset() == pytest.approx(0.03, abs=0.003)
+            assert f.daemons[1].clocks.worst() == pytest.approx(0.03, abs=0.003)
             await f.until(lambda: any("clock of agent 2 is off by +" in r.getMessage() for r in caplog.records),
                           6, "the warning")
     import logging
@@ -348,7 +349,7 @@ def test_an_exception_in_a_tick_lands_and_the_loop_keeps_ticking():
 
             def broken(*a, **k):
                 raise RuntimeError("injected bug")
-            d._formation_setpoint = broken
+            d.ctrl.formation_setpoint = broken
             await f.until_phase("FAILSAFE_LAND", 2)
             ticks = d.stats.ticks
             await asyncio.sleep(0.5)
@@ -418,11 +419,11 @@ def test_vehicles_that_start_at_one_point_may_spread_but_not_close_in_again():
             await asyncio.sleep(3.0)
             assert set(f.phases().values()) == {"FORMATION"}
             d1 = f.daemons[1]
-            assert 2 in d1._sep_armed  # they spread out to their circle points
+            assert 2 in d1.separation._armed  # they spread out to their circle points
             # agent 2 stops where it is, still in formation; agent 1's formation point goes onto it
             p2 = f.daemons[2].vehicle.state().position
-            still = type(d1.formation)(np.array([[p2[0], p2[1]], [p2[0], p2[1]], [3.0, 0.0], [0.0, -3.0]]))
-            d1.formation = f.daemons[2].formation = still
+            still = type(d1.ctrl.formation)(np.array([[p2[0], p2[1]], [p2[0], p2[1]], [3.0, 0.0], [0.0, -3.0]]))
+            d1.ctrl.formation = f.daemons[2].ctrl.formation = still
             await f.until(lambda: f.phases()[1] == "HOLD", 8, "separation hold")
     run(go())
 
@@ -461,7 +462,7 @@ def test_reference_mode_flies_the_formation_on_the_realistic_vehicle_and_records
             await asyncio.sleep(8.0)
             assert f.formation_error() < 0.4 * df0  # real-time ticks on a shared machine: not the simulator's 0.02
             d1 = f.daemons[1]
-            r_p, r_v = d1._ref
+            r_p, r_v = d1.ctrl._ref
             p = d1.mocap.latest().position[:2]
             assert np.linalg.norm(r_p - p) <= cfg.control.anchor + 1e-9  # (R3)
     run(go())
@@ -518,8 +519,8 @@ def test_a_lost_neighbour_is_logged_once_and_flagged_in_health(caplog):
             await asyncio.sleep(0.5)
             _silence(bus, "agent4")
             d1 = f.daemons[1]  # hears agent 4 in G1 (the directed ring)
-            await f.until(lambda: 4 in d1._lost, 8, "agent 4 lost")
-            assert d1._flags() & wire.HealthFlag.NEIGHBOUR_LOST
+            await f.until(lambda: 4 in d1.lost.lost, 8, "agent 4 lost")
+            assert d1.flags() & wire.HealthFlag.NEIGHBOUR_LOST
             await asyncio.sleep(0.5)
     with caplog.at_level("WARNING", logger="companion"):
         run(go())
@@ -545,7 +546,7 @@ def test_a_geofence_hold_sets_the_geofence_flag():
             f.ground.subscribe(keys.health(f.prefix, 1), on(wire.Kind.HEALTH))
             await f.formation()
             await f.until_phase("HOLD", 10)
-            assert f.daemons[1]._flags() & wire.HealthFlag.GEOFENCE_BREACH
+            assert f.daemons[1].flags() & wire.HealthFlag.GEOFENCE_BREACH
             f.cmd(wire.Command.STATUS_REQUEST)  # a HEALTH at the next tick
             # on the wire, not only in the daemon: the ground sees why the agent holds
             await f.until(lambda: all(any(fl & wire.HealthFlag.GEOFENCE_BREACH for fl in heard[k]) for k in heard),
@@ -582,7 +583,7 @@ def test_one_silent_agent_is_no_network_loss_for_the_others():
             await asyncio.sleep(2.0)
             # it was last heard in the air: the others hover for it (PeerHold), they do not hold and land
             assert [f.phases()[i] for i in (1, 2, 3)] == ["HOVER"] * 3
-            assert not any(d._network_down for i, d in f.daemons.items() if i != 4)
+            assert not any(d.link_checks.network.on for i, d in f.daemons.items() if i != 4)
     run(go())
 
 
@@ -609,10 +610,10 @@ def test_an_agent_whose_clock_is_off_the_swarms_refuses_start_and_the_others_tak
         f.daemons[3] = type(f.daemons[1])(cfg, 3, transport=bus.transport("agent3b"),
                                           clock=lambda: time.time() + 0.3)
         async with f:
-            await f.until(lambda: len(f.daemons[3].sync.offsets()) == 2 and len(f.daemons[1].sync.offsets()) == 2,
+            await f.until(lambda: len(f.daemons[3].clocks.sync.offsets()) == 2 and len(f.daemons[1].clocks.sync.offsets()) == 2,
                           8, "offset estimates")
-            assert f.daemons[3]._own_clock_skew() == pytest.approx(0.3, abs=0.01)
-            assert f.daemons[1]._own_clock_skew() is None  # one peer of two off: not this agent's clock
+            assert f.daemons[3].clocks.own_skew() == pytest.approx(0.3, abs=0.01)
+            assert f.daemons[1].clocks.own_skew() is None  # one peer of two off: not this agent's clock
             await f.takeoff()
             f.cmd(wire.Command.START, epoch=time.time() + 0.5)
             await f.until_phase("FORMATION", 5, ids=[1, 2])
@@ -646,13 +647,13 @@ def _daemon():
 def test_a_state_flood_is_rate_limited_per_sender_before_it_is_decoded():
     d = _daemon()
     for _ in range(100):  # all at one instant
-        d._on_state(keys.state(d.prefix, 2), b"garbage" * 12, T0)
-    assert d.drops.get("magic") == d._input_limit.burst == 10  # only the burst was decoded
+        d.on_state(keys.state(d.prefix, 2), b"garbage" * 12, T0)
+    assert d.drops.get("magic") == d.input.limit.burst == 10  # only the burst was decoded
     assert d.drops.get("rate_limited") == 90
-    d._on_state(keys.state(d.prefix, 3), b"garbage" * 12, T0)  # another sender has its own bucket
+    d.on_state(keys.state(d.prefix, 3), b"garbage" * 12, T0)  # another sender has its own bucket
     assert d.drops.get("magic") == 11
     for i in range(60):  # 1 s later agent 2 has 60 tokens again (3 / T), not more than the burst of 10
-        d._on_state(keys.state(d.prefix, 2), b"garbage" * 12, T0 + 1.0)
+        d.on_state(keys.state(d.prefix, 2), b"garbage" * 12, T0 + 1.0)
     assert d.drops.get("magic") == 21 and d.drops.get("rate_limited") == 140
 
 
@@ -661,10 +662,10 @@ def test_a_command_flood_is_rate_limited_and_leaves_the_grounds_commands_through
 
     d = _daemon()
     for _ in range(1000):
-        d._on_cmd(keys.cmd(d.prefix), b"garbage" * 8, T0)
+        d.on_cmd(keys.cmd(d.prefix), b"garbage" * 8, T0)
     assert d.drops.get("magic") == 10 and d.drops.get("rate_limited") == 990
     takeoff = wire.Cmd(sender=0, seq=1, send_time=T0, command=wire.Command.TAKEOFF, arg=0.5).encode()
-    d._on_cmd(keys.cmd(d.prefix), takeoff, T0)  # the flood did not claim the ground: its bucket is full
+    d.on_cmd(keys.cmd(d.prefix), takeoff, T0)  # the flood did not claim the ground: its bucket is full
     assert [type(e) for e, _ in d._pending] == [S.CmdTakeoff]
 
 
@@ -673,15 +674,15 @@ def test_a_forged_spike_is_dropped_counted_and_logged_once_a_second_while_the_re
     d = _daemon()
     key = keys.state(d.prefix, 2)
     k0 = int(T0 / 0.05)
-    d._on_state(key, _state(2, k0, (0.5, -1.0)), k0 * 0.05 + 0.001)
+    d.on_state(key, _state(2, k0, (0.5, -1.0)), k0 * 0.05 + 0.001)
     with caplog.at_level("WARNING", logger="companion"):
         for k in range(k0 + 1, k0 + 61):
             t = k * 0.05
-            d._on_state(key, _state(2, k, (3.5, -1.0)), t + 0.001)
-            d._on_state(key, _state(2, k, (0.5, -1.0)), t + 0.002)
+            d.on_state(key, _state(2, k, (3.5, -1.0)), t + 0.001)
+            d.on_state(key, _state(2, k, (0.5, -1.0)), t + 0.002)
             (e,) = d.neighbours.edges(k, {2: 1.0}, t + 0.002)
             assert e.used and e.sample.p[0] == 0.5
-        d._drop_log.flush(logging.getLogger("companion"), (k0 + 61) * 0.05, force=True)
+        d.input.drop_log.flush(logging.getLogger("companion"), (k0 + 61) * 0.05, force=True)
     assert d.drops.get("implausible_jump") == 60 and d.drops.get("duplicate") == 0
     lines = [r.getMessage() for r in caplog.records if "STATE" in r.getMessage()]
     assert lines[0].startswith("STATE dropped: implausible_jump: agent 2, k=")
@@ -712,7 +713,7 @@ def test_a_silent_ground_holds_every_agent_then_lands_it(caplog):
             beat.cancel()  # the ground station goes away
             await f.until(lambda: all(p == "HOLD" for p in f.phases().values()), 5, "all holding")
             assert all(d.sm.hold_causes == {"GroundLost"} for d in f.daemons.values())
-            assert all(d._flags() & wire.HealthFlag.GROUND_LOST for d in f.daemons.values())
+            assert all(d.flags() & wire.HealthFlag.GROUND_LOST for d in f.daemons.values())
             await f.until(lambda: all(p in ("FAILSAFE_LAND", "LANDED", "CONNECTED") for p in f.phases().values()),
                           10, "all landing after ground_land_after")
     with caplog.at_level("WARNING", logger="companion"):
@@ -731,7 +732,7 @@ def test_the_ground_back_before_the_landing_returns_a_ground_hold_to_hover_not_f
             beat = _heartbeat(f)
             try:
                 await f.until_phase("HOVER", 5)
-                assert not any(d._flags() & wire.HealthFlag.GROUND_LOST for d in f.daemons.values())
+                assert not any(d.flags() & wire.HealthFlag.GROUND_LOST for d in f.daemons.values())
             finally:
                 beat.cancel()
     run(go())
@@ -744,5 +745,5 @@ def test_a_daemon_that_never_heard_the_ground_flies_on_without_it():
             await f.formation()
             await asyncio.sleep(1.0)  # more than three ground timeouts
             assert f.phases() == {1: "FORMATION"}
-            assert not f.daemons[1]._ground_down
+            assert not f.daemons[1].link_checks.ground.on
     run(go())

@@ -251,6 +251,6 @@ def test_a_take_off_from_an_estimate_below_zero_is_no_geofence_breach(standins):
             await f.takeoff()
             await asyncio.sleep(1.0)
             assert d.sm.phase.name == "HOVER" and px4.mode == "AUTO_LOITER"
-            assert d.ground_z == pytest.approx(-0.8, abs=0.05)
+            assert d.ctrl.ground_z == pytest.approx(-0.8, abs=0.05)
             assert not [t for t in d.sm.history if t.target.name in ("HOLD", "STANDDOWN")]
     run(go())

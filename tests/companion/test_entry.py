@@ -142,11 +142,11 @@ def test_daemons_given_an_assignment_fly_their_slots_without_crossing():
             assert set(f.phases().values()) == {"FORMATION"}  # no separation hold
             assert closest > cfg.safety.min_separation, closest  # measured about 0.47 m (planned: 0.89 m)
             d1 = f.daemons[1]
-            h = sample(d1.formation, [d1.clock.k_now() - d1.k0], cfg.T).hp[0]
+            h = sample(d1.ctrl.formation, [d1.clock.k_now() - d1.ctrl.k0], cfg.T).hp[0]
             for i, d in f.daemons.items():
-                assert d.slot == plan.slots[i - 1] - 1 and list(d.sigma) == [s - 1 for s in plan.slots]
+                assert d.ctrl.slot == plan.slots[i - 1] - 1 and list(d.ctrl.sigma) == [s - 1 for s in plan.slots]
                 at = d.vehicle.state().position[:2]
-                assert np.linalg.norm(at - h[d.slot]) < 0.2 < np.linalg.norm(at - h[i - 1])  # its slot, not slot i
+                assert np.linalg.norm(at - h[d.ctrl.slot]) < 0.2 < np.linalg.norm(at - h[i - 1])  # its slot, not slot i
             assert f.formation_error() < 0.3
     run(go())
 
@@ -173,7 +173,7 @@ def test_a_start_with_a_bad_assignment_is_rejected_with_a_clear_log_line(caplog)
             f.ground.publish(keys.cmd(f.prefix), bad)
             await asyncio.sleep(0.5)
             d = f.daemons[1]
-            assert f.phases()[1] == "HOVER" and d.k0 is None and d.slot == 0
+            assert f.phases()[1] == "HOVER" and d.ctrl.k0 is None and d.ctrl.slot == 0
             assert d.drops.get("bad_assignment") == 1
     with caplog.at_level(logging.WARNING, logger="companion"):
         run(go())
@@ -260,9 +260,9 @@ def test_daemons_with_an_entry_start_where_they_hover_and_end_on_their_slots():
             plan = plan_entry(cfg, {i: d.mocap.latest().position for i, d in f.daemons.items()})
             await f.start(payload=plan.payload)
             d1 = f.daemons[1]
-            h0 = sample(d1.formation, [0], cfg.T).hp[0]
+            h0 = sample(d1.ctrl.formation, [0], cfg.T).hp[0]
             for i, d in f.daemons.items():  # h(0) of each agent's slot is where it hovered: no step at the epoch
-                assert np.linalg.norm(h0[d.slot] - at_start[i]) < 0.02
+                assert np.linalg.norm(h0[d.ctrl.slot] - at_start[i]) < 0.02
             closest = np.inf
             end = time.time() + 6.0
             while time.time() < end:

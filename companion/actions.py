@@ -1,0 +1,100 @@
+"""What the daemon does to the vehicle: a transition's actions, and the watchdog that stands in for a stalled loop."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+
+from . import statemachine as S
+from .safety import Watchdog as StallTimer
+from .vehicle.base import Vehicle, VehicleError
+
+log = logging.getLogger("companion")
+
+_MODE_ACTIONS = (S.Action.AUTOPILOT_TAKEOFF, S.Action.START_OFFBOARD, S.Action.AUTOPILOT_HOLD,
+                 S.Action.AUTOPILOT_LAND)
+
+
+async def carry_out(tr: S.Transition, vehicle: Vehicle, sm: S.FlightStateMachine, *, altitude: float,
+                    offboard_retries: int, clock, post, event) -> None:
+    """Carry out a transition's actions on the vehicle in order. A refusal stops there and becomes an
+    event: ``event(kind, detail)`` for the record, ``post(sm_event, detail)`` for the state machine
+    (OffboardRefused, or an Error unless the transition already lands or kills)."""
+    for action in tr.actions:
+        try:
+            if action == S.Action.ARM:
+                await vehicle.arm()
+            elif action == S.Action.AUTOPILOT_TAKEOFF:
+                await vehicle.takeoff(altitude)
+            elif action == S.Action.START_OFFBOARD:
+                await start_offboard(vehicle, offboard_retries)
+            elif action == S.Action.AUTOPILOT_HOLD:
+                await vehicle.hold()
+            elif action == S.Action.AUTOPILOT_LAND:
+                await vehicle.land()
+            elif action == S.Action.STOP_OFFBOARD:
+                # stop streaming only (the driver switches no mode: that would fight a pilot)
+                await vehicle.stop_offboard()
+            elif action == S.Action.KILL:
+                await vehicle.kill()
+            if action in _MODE_ACTIONS:
+                # the takeover check counts from when the vehicle accepted the mode, not when we asked
+                sm.command_accepted(clock())
+        except VehicleError as exc:
+            event("vehicle_refused", f"{action.name}: {exc}")
+            if action == S.Action.START_OFFBOARD:
+                post(S.OffboardRefused(str(exc)), str(exc))
+            elif tr.target not in (S.Phase.FAILSAFE_LAND, S.Phase.KILLED):
+                post(S.Error(f"{action.name} refused: {exc}"), str(exc))
+            return
+
+
+async def start_offboard(vehicle: Vehicle, retries: int) -> None:
+    """Offboard needs setpoints streamed first: HOVER streams them already (>= 1 s); retry as configured."""
+    last = None
+    for _ in range(retries + 1):
+        try:
+            await vehicle.start_offboard()
+            return
+        except VehicleError as exc:
+            last = exc
+            await asyncio.sleep(0.2)
+    raise VehicleError(f"offboard refused after {retries + 1} attempts: {last}")
+
+
+class Watchdog(threading.Thread):
+    """Sends the vehicle a safe setpoint from its own thread if the loop stops ticking.
+
+    The timing is safety.Watchdog's; this thread only polls it and, while the
+    daemon streams, re-sends a zero-velocity setpoint every ``timeout`` of a stall."""
+
+    def __init__(self, vehicle: Vehicle, timeout: float, clock=time.monotonic):
+        super().__init__(name="companion-watchdog", daemon=True)
+        self.vehicle, self.timeout, self.clock = vehicle, timeout, clock
+        self.timer = StallTimer(timeout, start=clock())
+        self.armed = False  # only while the daemon streams setpoints
+        self.fired = 0
+        self._stop = threading.Event()
+
+    def kick(self, streaming: bool) -> None:
+        self.timer.kick(self.clock())
+        self.armed = streaming
+
+    def run(self) -> None:
+        while not self._stop.wait(self.timeout / 2):
+            now = self.clock()
+            if self.armed and self.timer.expired(now):
+                stalled = self.timer.age(now)
+                try:
+                    self.vehicle.safe_setpoint_threadsafe()
+                except Exception:  # pragma: no cover - last line of defence
+                    log.exception("watchdog could not send the safe setpoint")
+                if self.fired == 0:
+                    log.error("control loop stalled for %.0f ms: zero-velocity setpoint sent", stalled * 1e3)
+                self.fired += 1
+                self.timer.kick(now)  # re-send every timeout while stalled
+
+    def stop(self) -> None:
+        self._stop.set()

@@ -1,0 +1,128 @@
+"""The runtime: composes a daemon's drivers, runs its loop to the end, and closes everything.
+
+``open_drivers`` builds what the caller did not pass in (companion.drivers:
+transport, vehicle, mocap), subscribes the daemon to its keys, connects the
+vehicle, starts the clock sync, the time-quality monitor and the watchdog
+thread, and reports the vehicle's preflight checks. ``run`` installs the
+signal handlers (the first SIGTERM/SIGINT lands: Shutdown; a second one
+exits at once only on the ground), ticks the daemon (companion.loop) until
+the state machine says it is done, and closes every part whatever one of
+them does. A start-up failure is one log line and an exit status: 2 for a
+missing or foreign key (security.SecurityError: no restart can help), 1
+otherwise.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import gc
+import json
+import logging
+import signal
+
+import numpy as np
+
+from . import drivers, security
+from . import keys as K
+from . import statemachine as S
+from .actions import Watchdog
+from .telemetry import Telemetry
+from .vehicle import faults as sim_faults
+
+log = logging.getLogger("companion")
+
+
+async def open_drivers(d) -> None:
+    cfg = d.cfg
+    if d.transport is None:
+        d.transport = drivers.make_transport(cfg, d.id, d.now)
+    if cfg.security.enabled and d.input.verifier is None:  # only the ground's signed commands are obeyed
+        d.input.verifier = security.CommandVerifier(cfg.security.keys, d.prefix, cfg.security.command_max_age)
+    if d.vehicle is None:
+        home = np.zeros(3)
+        home[: d.dim] = d.sc.p0[d.i][: d.dim]
+        d.vehicle = drivers.make_vehicle(cfg, d.id, home)
+    if d.mocap is None:
+        forward = None if cfg.vehicle.mocap_forward == "none" else d.vehicle.forward_mocap
+
+        def on_pose(pose) -> None:  # every pose, at the mocap rate, into the velocity fit (the tick sees the newest)
+            d.estimator.update(pose.meas_time, pose.position)
+            if forward is not None:
+                forward(pose)
+
+        d.mocap = drivers.make_mocap(cfg, d.id, d.vehicle, d.transport, d.drops, d.now, on_pose)
+    d.telemetry = Telemetry(d.transport, d.prefix, d.id, d.dim, clock=d.now, on_error=d.event)
+    await d.transport.start()
+    d.transport.subscribe(K.all_states(d.prefix), d.on_state, latest=True)
+    d.transport.subscribe(K.cmd(d.prefix), d.on_cmd)
+    d.transport.subscribe(K.ground(d.prefix), d.input.ground)
+    await d.mocap.start()
+    await d.vehicle.connect(cfg.vehicle.connect_timeout)
+    from .timesync import ClockSync
+
+    d.clocks.sync = ClockSync(d.transport, d.prefix, d.id, clock=d.now, warn_offset=cfg.safety.clock_offset_warn,
+                              max_round_trip=cfg.safety.clock_max_round_trip)
+    d.clocks.sync.serve()
+    d.spawn(d.clocks.sync.run([a.id for a in cfg.agents if a.id != d.id], period=2.0))
+    d.spawn(d.time_quality.run())  # chrony's (or the kernel's) view of this clock (docs/deploy.md)
+    sim_faults.attach(d.transport, d.prefix, d.id, d.vehicle, d.mocap, d.event)
+    d.watchdog = Watchdog(d.vehicle, cfg.safety.watchdog_timeout)
+    d.watchdog.start()
+    try:  # report what matters on the autopilot (parameters are read, never written)
+        for name, ok, detail in await d.vehicle.preflight():
+            (log.info if ok else log.warning)("preflight %s: %s", name, detail)
+            d.event("preflight", f"{'ok' if ok else 'CHECK'} {name}: {detail}")
+    except Exception as exc:  # a failed check is reported, not fatal
+        log.warning("preflight check failed: %s", exc)
+
+
+async def close_drivers(d) -> None:
+    d.input.drop_log.flush(log, d.now(), force=True)
+    if d.watchdog is not None:
+        d.watchdog.stop()
+    for t in list(d.tasks):
+        t.cancel()
+    for part in (d.mocap, d.vehicle, d.transport):
+        if part is not None:
+            try:
+                await part.close()
+            except Exception:  # closing must finish whatever one part does
+                log.exception("closing %s failed", type(part).__name__)
+    if d.recorder is not None:
+        d.recorder.close()
+
+
+def on_signal(d) -> None:
+    d.signals += 1
+    d.post(S.Shutdown(), "signal")
+    if d.signals > 1 and not d.sm.is_airborne:
+        d.exit_now.set()
+
+
+async def run(d) -> int:
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        try:
+            loop.add_signal_handler(sig, on_signal, d)
+        except (NotImplementedError, RuntimeError):  # not the main thread (tests)
+            pass
+    try:
+        await open_drivers(d)
+    except Exception as exc:
+        log.error("start-up failed: %s", exc)
+        await close_drivers(d)
+        return 2 if isinstance(exc, security.SecurityError) else 1
+    gc.collect()
+    gc.freeze()  # start-up objects (modules, config, numpy) leave the collector's scans: shorter pauses
+    d.loop.ready(f"agent {d.id} ticking at {1 / d.T:g} Hz")
+    d.stats.started = d.now()
+    try:
+        await d.loop.run(d.tick, lambda exc, why: d.fire(S.Error(str(exc)), why),
+                         lambda: d.input.drop_log.flush(log, d.now()),  # the summary of a flood that has stopped
+                         lambda: d.exit_now.is_set() or d.sm.wants_exit)
+    finally:
+        if d.notifier is not None:
+            d.notifier.stopping("landing done, closing")
+        await close_drivers(d)
+    log.info("exit: %s", json.dumps(d.stats.summary()))
+    return 0

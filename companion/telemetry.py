@@ -1,0 +1,125 @@
+"""What a daemon tells the swarm and the ground: STATE each tick, HEALTH once a second, the loop's numbers.
+
+``Telemetry`` encodes and publishes (a message that cannot be encoded, e.g. a
+position outside the plausible range, becomes an event, never an exception
+in the loop); ``LoopStats`` keeps the tick timing the exit line, HEALTH and
+the benchmarks report; ``ClockView`` turns the clock-sync estimates into
+the offsets HEALTH carries and START checks.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import keys, wire
+
+
+@dataclass
+class LoopStats:
+    lateness: deque = field(default_factory=lambda: deque(maxlen=1200))  # s
+    compute: deque = field(default_factory=lambda: deque(maxlen=1200))  # s
+    latency: deque = field(default_factory=lambda: deque(maxlen=1200))  # mocap received -> setpoint out, s
+    ticks: int = 0
+    missed: int = 0
+    started: float = 0.0
+
+    @staticmethod
+    def pct(d, q) -> float:
+        return float(np.percentile(np.asarray(d), q)) if d else float("nan")
+
+    def summary(self) -> dict:
+        ms = 1e3
+        return {
+            "ticks": self.ticks, "missed_deadlines": self.missed,
+            "jitter_ms": {"p50": self.pct(self.lateness, 50) * ms, "p99": self.pct(self.lateness, 99) * ms,
+                          "max": (max(self.lateness) * ms) if self.lateness else float("nan")},
+            "compute_ms": {"p50": self.pct(self.compute, 50) * ms, "p99": self.pct(self.compute, 99) * ms},
+            "mocap_to_setpoint_ms": {"p50": self.pct(self.latency, 50) * ms, "p99": self.pct(self.latency, 99) * ms},
+        }
+
+    def rate(self, now: float) -> float:
+        elapsed = now - self.started
+        return self.ticks / elapsed if elapsed > 0 else 0.0
+
+
+class ClockView:
+    """Each peer's clock minus ours, from ``timesync.ClockSync`` (None before it runs)."""
+
+    def __init__(self, offset_max: float):
+        self.offset_max = offset_max
+        self.sync = None
+
+    def peer_offsets(self) -> list[float]:
+        """Each peer's clock minus ours (s), for the peers with an estimate."""
+        return [o for o, _, _ in self.sync.offsets().values()] if self.sync is not None else []
+
+    def worst(self) -> float:
+        """The peer clock offset of largest magnitude (s), 0 before any estimate."""
+        offsets = self.peer_offsets()
+        return float(max(offsets, key=abs)) if offsets else 0.0
+
+    def own_skew(self) -> float | None:
+        """Our clock minus the swarm's (s) when more than half the peers with an estimate see it beyond
+        safety.clock_offset_max (the odd one out is this agent), else None."""
+        offsets = self.peer_offsets()
+        if not offsets or sum(abs(o) > self.offset_max for o in offsets) * 2 <= len(offsets):
+            return None
+        return -float(np.median(offsets))
+
+    def as_record(self) -> dict:
+        if self.sync is None:
+            return {}
+        return {str(j): {"offset_ms": o * 1e3, "delay_ms": d * 1e3} for j, (o, d, _) in self.sync.offsets().items()}
+
+
+class Telemetry:
+    """Agent ``agent_id``'s STATE and HEALTH on ``transport`` (docs/wire_format.md)."""
+
+    def __init__(self, transport, prefix: str, agent_id: int, dim: int, clock=time.time, on_error=None):
+        self.transport, self.prefix, self.id, self.dim, self.now = transport, prefix, agent_id, dim, clock
+        self.seq = wire.SeqCounter()
+        self.on_error = on_error or (lambda kind, detail: None)  # (event kind, detail): the daemon logs it
+        self.missed_reported = 0  # missed deadlines at the last HEALTH
+
+    def state(self, k: int, meas_time: float, p3, v3, mode, flags: wire.HealthFlag) -> None:
+        d = self.dim
+        pos, vel = np.zeros(3), np.zeros(3)
+        pos[:d], vel[:d] = p3[:d], v3[:d]
+        try:
+            msg = wire.State(sender=self.id, seq=self.seq.next(wire.Kind.STATE), send_time=self.now(), k=k,
+                             meas_time=meas_time, dim=d, position=tuple(pos), velocity=tuple(vel), mode=mode,
+                             flags=flags)
+            self.transport.publish(keys.state(self.prefix, self.id), msg.encode())
+        except (wire.WireError, ValueError) as exc:
+            self.on_error("state_not_sent", str(exc))
+
+    def health(self, mode, flags: wire.HealthFlag, stats: LoopStats, clock_offset: float, edges) -> None:
+        s = stats.summary()
+        try:
+            msg = wire.Health(sender=self.id, seq=self.seq.next(wire.Kind.HEALTH), send_time=self.now(), mode=mode,
+                              flags=flags, missed_deadlines=min(stats.missed, 2 ** 32 - 1),
+                              jitter_p99_ms=float(np.nan_to_num(s["jitter_ms"]["p99"])),
+                              loop_rate_hz=float(stats.rate(self.now())), clock_offset_s=clock_offset,
+                              edges=tuple(edges)[:255])
+            self.transport.publish(keys.health(self.prefix, self.id), msg.encode())
+        except (wire.WireError, ValueError) as exc:
+            self.on_error("health_not_sent", str(exc))
+        self.missed_reported = stats.missed
+
+    def flags(self, sm_flags: wire.HealthFlag, *, mocap_ok: bool, neighbour_lost: bool, stats: LoopStats,
+              clock_bad: bool) -> wire.HealthFlag:
+        """HEALTH/STATE flags: the state machine's (mocap, link, geofence hold, ground) and the daemon's own."""
+        F, f = wire.HealthFlag, sm_flags
+        if not mocap_ok:  # also before the state machine heard of mocap at all
+            f |= F.MOCAP_STALE
+        if neighbour_lost:
+            f |= F.NEIGHBOUR_LOST
+        if stats.missed > self.missed_reported:
+            f |= F.DEADLINE_MISSED  # since the last HEALTH
+        if clock_bad:
+            f |= F.CLOCK_UNSYNCED
+        return f

@@ -1,0 +1,109 @@
+"""companion.controller: one agent's protocol (5), tracking law and hold, with no IO and no clock."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.controller import HEIGHT_P, BadAssignment, FormationController
+from companion.core.formation import FormationSequence, sample
+from companion.core.protocol import agent_input
+from companion.neighbours import NeighbourTable
+from companion.scenario import build
+from tests.companion.daemon_harness import make_config
+
+CIRCLE = "{type: circle, radius: 0.8, omega: 0.5}"
+
+
+def controller(cfg=None, agent_id=1) -> FormationController:
+    cfg = cfg or make_config()
+    return FormationController(cfg, build(cfg), agent_id, NeighbourTable(agent_id, cfg.T, cfg.delays.tau_max, 0.5))
+
+
+def test_a_start_assigning_the_wrong_number_of_slots_is_a_bad_assignment():
+    c = controller()
+    with pytest.raises(BadAssignment, match="assigns 3 slots, the swarm has 4 agents"):
+        c.prepare_start([2, 1, 3], None)
+
+
+def test_a_prepared_start_takes_effect_only_when_it_begins():
+    c = controller()
+    c.prepare_start([2, 1, 3, 4], None)
+    assert c.slot == 0 and c.next_slot == 1 and c.k0 is None
+    c.begin(500)
+    assert c.k0 == 500 and c.slot == 1 and list(c.sigma) == [1, 0, 2, 3]
+
+
+def test_a_bad_formation_from_the_ground_is_refused_and_the_running_one_kept():
+    c = controller()
+    before = c.formation
+    with pytest.raises(ValueError):
+        c.set_formation("{type: circle, radius: -1}", 100)
+    with pytest.raises(ValueError):
+        c.set_formation("[not, a, mapping", 100)
+    assert c.formation is before
+
+
+def test_a_new_formation_blends_in_from_its_start_sample():
+    c = controller()
+    c.begin(100)
+    c.set_formation(CIRCLE, 140)
+    assert isinstance(c.formation, FormationSequence)
+    assert c.formation.start_times[1] == pytest.approx(40 * c.T)
+
+
+def test_direct_mode_sends_the_measured_velocity_plus_T_u_with_u_from_protocol_5():
+    cfg = make_config()
+    c = controller(cfg)
+    c.begin(0)
+    p3, v3 = np.array([0.3, -0.2, 0.5]), np.array([0.1, 0.0, 0.0])
+    (v_sp, a_sp), info, edges = c.formation_setpoint(10, p3, v3, now=0.0)
+    s = sample(c.formation, [10], cfg.T, exact=c.sc.exact)
+    eps = np.stack([p3[:2] - s.hp[0, 0], v3[:2] - s.hv[0, 0]])
+    u = agent_input(eps, s.ha[0, 0], np.zeros((0, 2, 2)), np.zeros(0), c.sc.gains)  # no neighbour heard yet
+    assert np.allclose(a_sp[:2], u) and np.allclose(v_sp[:2], v3[:2] + cfg.T * u)
+    assert all(not e.used for e in edges)
+
+
+def test_in_two_axes_the_height_is_held_above_the_take_off_ground():
+    c = controller()
+    c.begin(0)
+    c.ground_z, c.altitude = -0.4, 1.0
+    (v_sp, _), _, _ = c.formation_setpoint(0, np.array([0.0, 0.0, 0.2]), np.zeros(3), now=0.0)
+    assert v_sp[2] == pytest.approx(HEIGHT_P * (-0.4 + 1.0 - 0.2))
+
+
+def test_the_hold_latches_its_point_and_steers_back_to_it():
+    cfg = make_config()
+    c = controller(cfg)
+    first, _ = c.hold_setpoint(np.array([1.0, 2.0, 1.0]))
+    assert np.allclose(first, 0.0)
+    v, _ = c.hold_setpoint(np.array([1.2, 2.0, 1.0]))
+    assert v[0] < 0 and v[0] == pytest.approx(-cfg.vehicle.hold_kp * 0.2 - cfg.vehicle.hold_ki * cfg.T * 0.2)
+
+
+def test_the_hold_follows_the_vehicle_until_the_autopilot_takes_our_setpoints():
+    c = controller()
+    c.hold_setpoint(np.array([0.0, 0.0, 1.0]), latch=False)
+    v, _ = c.hold_setpoint(np.array([0.5, 0.0, 1.0]), latch=False)
+    assert np.allclose(v, 0.0) and np.allclose(c.hold_point, [0.5, 0.0, 1.0])
+
+
+def test_a_hold_point_is_never_below_the_ground_plus_20_cm():
+    c = controller()
+    c.ground_z = 0.1
+    c.hold_setpoint(np.array([0.0, 0.0, 0.05]))
+    assert c.hold_point[2] == pytest.approx(0.3)
+
+
+def test_the_reference_starts_from_the_vehicle_and_restarts_after_a_pause():
+    cfg = make_config()
+    cfg = cfg.model_copy(update={"control": cfg.control.model_copy(update={"mode": "reference"})})
+    c = controller(cfg)
+    c.begin(0)
+    c.formation_setpoint(0, np.array([0.3, 0.1, 0.5]), np.zeros(3), now=0.0)
+    _, info, _ = c.formation_setpoint(1, np.array([0.3, 0.1, 0.5]), np.zeros(3), now=0.05)
+    assert np.linalg.norm(info["ref"]["p"] - [0.3, 0.1]) < 0.05  # one step of the double integrator from p
+    c.idle()
+    _, info, _ = c.formation_setpoint(2, np.array([-1.0, 0.0, 0.5]), np.zeros(3), now=0.1)
+    assert np.allclose(info["ref"]["p"], [-1.0, 0.0])
