@@ -65,6 +65,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--plant", choices=["ideal", "realistic"], default="ideal")
     ap.add_argument("--json", metavar="FILE")
+    ap.add_argument("--profile", action="store_true", help="each daemon writes OUT/agentN.prof (companion --profile)")
     args = ap.parse_args()
     cfg = load_config(EXAMPLES / "paper_section4.yaml")
     cfg = cfg.model_copy(update={
@@ -74,7 +75,7 @@ def main() -> None:
     })
     cfg = subset(cfg, args.agents)
     out = Path(tempfile.mkdtemp(prefix="bench-daemon-"))
-    swarm = Swarm(cfg, out)
+    swarm = Swarm(cfg, out, profile=args.profile)
     try:
         swarm.start()
         usage = asyncio.run(fly(swarm, args.duration))
@@ -87,7 +88,8 @@ def main() -> None:
         line = [ln for ln in (out / f"agent{i}.log").read_text().splitlines() if " exit: " in ln][-1]
         stats = json.loads(line.split(" exit: ", 1)[1])
         rows[i] = {**stats, **usage[i]}
-    print(f"{args.agents} daemon(s), {args.plant} sim vehicle, {args.duration:g} s of formation at 20 Hz")
+    print(f"{args.agents} daemon(s), {args.plant} sim vehicle, {args.duration:g} s of formation at 20 Hz"
+          + (f"; profiles in {out}" if args.profile else ""))
     print(f"{'agent':>5} {'jitter p50/p99/max ms':>24} {'compute p50/p99 ms':>19} {'latency p50/p99 ms':>19}"
           f" {'CPU %':>6} {'RSS MB':>7}")
     for i, r in rows.items():

@@ -361,7 +361,22 @@ def cmd_daemon(args) -> int:
 
     from .daemon import run_daemon
 
-    return run_daemon(cfg, args.id, config_text=Path(args.config).read_text(encoding="utf-8"), forced=reasons)
+    fly = lambda: run_daemon(cfg, args.id, config_text=Path(args.config).read_text(encoding="utf-8"),  # noqa: E731
+                             forced=reasons)
+    if not args.profile:
+        return fly()
+    import cProfile
+
+    prof = cProfile.Profile()  # the loop thread: every tick, callback and driver call of the flight
+    try:
+        return prof.runcall(fly)
+    finally:
+        try:
+            prof.dump_stats(args.profile)
+            print(f"companion: profile of agent {args.id} written to {args.profile} "
+                  f"(python -m pstats {args.profile})", file=sys.stderr)
+        except OSError as exc:
+            print(f"companion: error: --profile {args.profile}: {exc}", file=sys.stderr)
 
 
 def cmd_ctl(args) -> int:
@@ -410,6 +425,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", dest="force_fly", action="store_true",
                    help="with --id: fly a config that fails the start-up check ('companion check'), logging every "
                         "reason as an error")
+    p.add_argument("--profile", metavar="FILE",
+                   help="with --id: profile the flight (cProfile, the loop thread) and write it to FILE at exit")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     ct = sub.add_parser("ctl", help="ground control over zenoh")
     ct.add_argument("action", choices=["takeoff", "start", "land", "hold", "kill", "formation", "status", "monitor"])
@@ -508,7 +525,7 @@ def cmd_keys_init(args) -> int:
                        days=args.days, listen=args.listen)
     print(f"wrote the swarm CA and {len(security.identities(ids))} identities to {directory}:")
     print("  every machine: ca.pem and ground.pem (the ground's certificate: daemons check command signatures)")
-    print(f"  drone N: drone-N.pem, drone-N.key;  ground station: ground.*, mocap-bridge.*, router.*, router.json5")
+    print("  drone N: drone-N.pem, drone-N.key;  ground station: ground.*, mocap-bridge.*, router.*, router.json5")
     print("  ca.key signs certificates only: keep it off the vehicles, offline")
     print(f"then set security.enabled: true and tls/ endpoints in {args.config}; run the router with "
           f"router.json5 (python -m companion.transport.router --zenoh-config router.json5, or zenohd -c)")

@@ -253,7 +253,7 @@ class DelayConfig(Strict):
 # ------------------------------------------------------------ flight parts
 
 
-class Geofence(Strict):
+class GeofenceConfig(Strict):
     min: list[Finite] = Field(description="[x, y, z] lower corner, ENU metres")
     max: list[Finite] = Field(description="[x, y, z] upper corner, ENU metres")
 
@@ -269,7 +269,7 @@ class SafetyConfig(Strict):
         45.0, description="deg: the vehicle's tilt limit (PX4's MPC_TILTMAX_AIR, default 45). 'companion check' "
                           "fails a formation whose acceleration needs more tilt, atan(a_hor / g), g = 9.81 m/s^2; "
                           "nothing sets it on the vehicle, so raise MPC_TILTMAX_AIR to match")
-    geofence: Geofence = Geofence(min=[-5.0, -5.0, 0.0], max=[5.0, 5.0, 3.0])
+    geofence: GeofenceConfig = GeofenceConfig(min=[-5.0, -5.0, 0.0], max=[5.0, 5.0, 3.0])
     min_separation: Positive = Field(0.3, description="warning / hold distance to any neighbour, m")
     mocap_timeout: Positive = Field(0.3, description="no pose for this long: hold (s)")
     mocap_land_after: Positive = Field(2.0, description="no pose for this long: land (s)")
@@ -310,6 +310,11 @@ class TransportConfig(Strict):
     multicast_scouting: bool = False
     timestamping: bool = True
     key_prefix: str | None = Field(None, description="default: the swarm name")
+    subscribe: Literal["all", "neighbours"] = Field(
+        "all", description="the STATE keys a daemon subscribes to: every agent's (separation and PeerHold see "
+                           "everyone; traffic grows as N^2), or only its in-neighbours' in the schedule's graphs "
+                           "(grows as N times the in-degree; separation and PeerHold then see only those: "
+                           "docs/daemon.md)")
     zenoh: dict[str, Any] = Field(default_factory=dict, description="passthrough: zenoh config key -> JSON value")
 
 
@@ -368,6 +373,10 @@ class VehicleConfig(Strict):
         description="how mocap poses reach EKF2: vision_position (VISION_POSITION_ESTIMATE, NED: EKF2 aligns its "
                     "heading and arms without GPS), odometry (ODOMETRY in MAVSDK's LOCAL_FRD frame: PX4 v1.16 does "
                     "not align its heading from it, so it arms only with GPS) or none")
+    mocap_forward_hz: Positive = Field(
+        50.0, description="the most mocap poses a second forwarded to the autopilot (the daemon's own velocity "
+                          "estimate still takes every pose): PX4 wants vision at 30-50 Hz, and each one costs "
+                          "the daemon a MAVLink message")
     ekf_origin: EkfOrigin = Field(default_factory=lambda: EkfOrigin(),
                                   description="the EKF2 global origin set for flight without GNSS")
     set_parameters: dict[str, float] = Field(

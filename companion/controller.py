@@ -122,6 +122,10 @@ class FormationController:
         self._h_cache[kappa] = (self.formation, value)
         return value
 
+    def schedule_in_neighbours(self) -> list[int]:
+        """Every agent j with a_ij > 0 in any graph of the schedule: whom this agent ever listens to."""
+        return sorted({int(j) + 1 for g in self.sc.schedule.graphs for j in np.nonzero(g.A[self.i])[0]})
+
     def in_neighbours(self, kappa: int) -> dict[int, float]:
         """{j: a_ij} of G(kappa)."""
         A = self.sc.schedule.adjacency_at(max(kappa, 0))

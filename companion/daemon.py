@@ -231,6 +231,7 @@ class Daemon:
         s = self.stats.summary()
         if self.recorder is not None:
             self.recorder.health({**s, "drops": self.drops.as_dict(), "phase": self.sm.phase.name,
+                                  "state_decodes": self.input.decoded,
                                   "clock_offsets": self.clocks.as_record(), "edges": [e.__dict__ for e in edges]},
                                  self.now())
         if self.notifier is not None:

@@ -41,10 +41,13 @@ class NetworkInput:
         self.limit = input_rate_limiter(T)
         self.drop_log = DropLog(DROP_LOG_S)
         self.ground_heard: float | None = None  # receive time of the last ground heartbeat (None: never)
+        self.decoded = 0  # STATE messages decoded (the cost that transport.subscribe: neighbours bounds)
 
     def state(self, key: str, payload: bytes, recv_time: float) -> bool:
         """A neighbour's STATE into the table; True when it was taken."""
         sender = keys.agent_id(key)
+        if sender == self.id:  # our own STATE, back from a wildcard subscription: not worth a decode
+            return False
         # one bucket per agent of the swarm, one for every other key: a flood is cut before it costs a decode
         if not self.limit.allow(("state", sender if sender is not None and 1 <= sender <= self.n else None),
                                 recv_time):
@@ -52,6 +55,7 @@ class NetworkInput:
             return False
         msg, reason, detail = wire.safe_decode_detail(wire.Kind.STATE, payload, expected_id=sender, now=recv_time,
                                                       drops=self.drops)
+        self.decoded += 1
         if msg is None:
             self.drop_log.drop(log, "STATE", reason, recv_time, "STATE dropped: %s (%s)", detail, key)
             return False

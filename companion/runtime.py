@@ -18,6 +18,7 @@ import asyncio
 import gc
 import json
 import logging
+import math
 import signal
 
 import numpy as np
@@ -44,16 +45,24 @@ async def open_drivers(d) -> None:
         d.vehicle = drivers.make_vehicle(cfg, d.id, home)
     if d.mocap is None:
         forward = None if cfg.vehicle.mocap_forward == "none" else d.vehicle.forward_mocap
+        gap = 0.9 / cfg.vehicle.mocap_forward_hz  # at most mocap_forward_hz, with room for the poses' jitter
+        last = [-math.inf]
 
         def on_pose(pose) -> None:  # every pose, at the mocap rate, into the velocity fit (the tick sees the newest)
             d.estimator.update(pose.meas_time, pose.position)
-            if forward is not None:
+            dt = pose.meas_time - last[0]
+            if forward is not None and (dt >= gap or dt < 0):  # (a clock stepped back starts afresh)
+                last[0] = pose.meas_time
                 forward(pose)
 
         d.mocap = drivers.make_mocap(cfg, d.id, d.vehicle, d.transport, d.drops, d.now, on_pose)
     d.telemetry = Telemetry(d.transport, d.prefix, d.id, d.dim, clock=d.now, on_error=d.event)
     await d.transport.start()
-    d.transport.subscribe(K.all_states(d.prefix), d.on_state, latest=True)
+    if cfg.transport.subscribe == "all":
+        d.transport.subscribe(K.all_states(d.prefix), d.on_state, latest=True)
+    else:  # only whom protocol (5) uses (docs/daemon.md, Traffic)
+        for j in d.ctrl.schedule_in_neighbours():
+            d.transport.subscribe(K.state(d.prefix, j), d.on_state, latest=True)
     d.transport.subscribe(K.cmd(d.prefix), d.on_cmd)
     d.transport.subscribe(K.ground(d.prefix), d.input.ground)
     await d.mocap.start()
@@ -124,5 +133,7 @@ async def run(d) -> int:
         if d.notifier is not None:
             d.notifier.stopping("landing done, closing")
         await close_drivers(d)
-    log.info("exit: %s", json.dumps(d.stats.summary()))
+    elapsed = d.now() - d.stats.started
+    log.info("exit: %s", json.dumps({**d.stats.summary(), "state_decodes": d.input.decoded,
+                                     "state_decodes_per_s": d.input.decoded / elapsed if elapsed > 0 else 0.0}))
     return 0

@@ -196,7 +196,7 @@ def cmd_sitl(args) -> int:
     for r in range(args.runs):
         out = Path(args.out) / f"run{r + 1}" if args.runs > 1 else Path(args.out)
         s = sitl.run(cfg, out, args.duration, px4=str(build_dir), hover=args.hover,
-                     make_figures=not args.no_figures, params=params, tls=not args.no_tls)
+                     make_figures=not args.no_figures, params=params, tls=not args.no_tls, profile=args.profile)
         results.append(s)
         df = s.get("Df", {})
         wander = s.get("hover_wander_rms_m", {})
@@ -280,6 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--hover", type=float, default=8.0, metavar="S",
                     help="seconds of the daemons' own hover setpoints before the epoch (default 8)")
     st.add_argument("--runs", type=int, default=1, metavar="N", help="fly the mission N times (default 1)")
+    st.add_argument("--profile", action="store_true",
+                    help="each daemon profiles its flight (companion --profile): OUT/agentN.prof")
     st.add_argument("--px4", metavar="DIR", help="the PX4 build directory (default: $PX4_SITL)")
     st.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="a PX4 parameter for every instance, over the harness's mocap set (repeatable)")
@@ -308,8 +310,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _exit_on_sigterm(signum, frame) -> None:  # noqa: ARG001
+    sys.exit(128 + signum)  # SystemExit runs every finally: the harnesses stop what they started
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
     args = build_parser().parse_args(argv)
+    try:
+        if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:  # a SIGTERM stops the processes a harness started
+            signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    except ValueError:  # not the main thread
+        pass
     if getattr(args, "duration", None) is not None and not args.duration > 0:
         print("sim-harness: error: --duration must be > 0 seconds", file=sys.stderr)
         return 2

@@ -433,12 +433,13 @@ def write_truth_csv(truth: Truth, path: Path) -> None:
 
 def run(cfg: SwarmConfig, out: Path, duration: float, *, px4: str | None = None, hover: float = 8.0,
         origin=(47.397742, 8.545594, 489.4), make_figures: bool = True,
-        params: dict[str, float] | None = None, tls: bool = True) -> dict:
-    """One SITL mission; returns (and writes to DIR/summary.json) its numbers."""
+        params: dict[str, float] | None = None, tls: bool = True, profile: bool = False) -> dict:
+    """One SITL mission; returns (and writes to DIR/summary.json) its numbers. ``profile``: each daemon
+    writes DIR/agentN.prof (companion --profile)."""
     build_dir = px4_build(px4)
     out.mkdir(parents=True, exist_ok=True)
     spawn = spawn_points(cfg)
-    swarm = SitlSwarm(cfg, out, build_dir, origin, spawn, params, tls=tls)
+    swarm = SitlSwarm(cfg, out, build_dir, origin, spawn, params, tls=tls, profile=profile)
     truth = Truth(cfg)
     summary: dict = {"config": cfg.swarm, "agents": cfg.n, "duration_s": duration, "px4_build": build_dir.name,
                      "spawn_enu": spawn.tolist(), "px4_params": swarm.params, "ok": False}

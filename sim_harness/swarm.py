@@ -120,7 +120,8 @@ class Swarm:
     """Processes of one harness run; ``close()`` always ends every one of them."""
 
     def __init__(self, cfg: SwarmConfig, out: Path, *, python: str = sys.executable, env: dict | None = None,
-                 keep_vehicles: bool = False, tls: bool = True, routers: int = 1, mode: str | None = None):
+                 keep_vehicles: bool = False, tls: bool = True, routers: int = 1, mode: str | None = None,
+                 profile: bool = False):
         """``routers``: how many routers (2: redundant, see redundant_transport); ``mode``: the daemons'
         zenoh mode (default client with one router, peer with more)."""
         self.cfg = cfg
@@ -137,6 +138,7 @@ class Swarm:
         self.env = {**os.environ, **(env or {})}
         self.router: subprocess.Popen | None = None
         self.agents: dict[int, subprocess.Popen] = {}
+        self.profile = profile  # each daemon writes OUT/agentN.prof (companion --profile)
         self._logs = []
 
     def connect(self) -> list[str]:
@@ -201,8 +203,9 @@ class Swarm:
     def start_agent(self, i: int) -> subprocess.Popen:
         log = open(self.out / f"agent{i}.log", "w")
         self._logs.append(log)
-        p = subprocess.Popen([self.python, "-m", "companion.cli", "--id", str(i), "--config", str(self.config_path)],
-                             stdout=log, stderr=subprocess.STDOUT, env=self.env)
+        extra = ["--profile", str(self.out / f"agent{i}.prof")] if self.profile else []
+        p = subprocess.Popen([self.python, "-m", "companion.cli", "--id", str(i), "--config", str(self.config_path),
+                              *extra], stdout=log, stderr=subprocess.STDOUT, env=self.env)
         self.agents[i] = p
         return p
 
@@ -324,10 +327,13 @@ def daemon_log_facts(path: Path) -> dict:
 
 
 def failsafes_of(transitions: dict) -> dict:
-    """Per agent, the logged transitions into or out of a failsafe (HOLD, FAILSAFE_LAND, STANDDOWN);
-    only agents that had one."""
-    out = {j: [t for t in tr if any(f"{p} ->" in t or f"-> {p}" in t for p in ("HOLD", "FAILSAFE_LAND", "STANDDOWN"))]
-           for j, tr in transitions.items()}
+    """Per agent, the logged transitions into or out of a failsafe (HOLD, FAILSAFE_LAND, STANDDOWN), and out
+    of the formation into a hover (PeerHold: another agent's failure stopped this one); only agents that had
+    one."""
+    def failsafe(t: str) -> bool:
+        return (any(f"{p} ->" in t or f"-> {p}" in t for p in ("HOLD", "FAILSAFE_LAND", "STANDDOWN"))
+                or "FORMATION -> HOVER" in t)
+    out = {j: [t for t in tr if failsafe(t)] for j, tr in transitions.items()}
     return {j: f for j, f in out.items() if f}
 
 

@@ -404,3 +404,25 @@ def test_output_piped_into_a_reader_that_stops_ends_without_a_traceback():
     p = subprocess.run(f"{sys.executable} -m companion.cli config schema | head -c 10", shell=True,
                        capture_output=True, text=True, timeout=60)
     assert p.stdout == '{\n  "$defs'[:10] and "Traceback" not in p.stderr
+
+
+def test_the_daemon_with_profile_writes_a_profile_of_its_ticks_at_exit(tmp_path, paper_yaml):
+    import pstats
+    import signal
+    import subprocess
+    import time
+
+    cfg = tmp_path / "swarm.yaml"
+    cfg.write_text(paper_yaml)  # its records go to tmp_path (the working directory)
+    prof = tmp_path / "agent1.prof"
+    p = subprocess.Popen([sys.executable, "-m", "companion.cli", "--id", "1", "--config", str(cfg), "--profile",
+                          str(prof)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    time.sleep(4.0)  # start-up and a few dozen ticks on the sim vehicle (no router: nobody else is heard)
+    p.send_signal(signal.SIGTERM)
+    time.sleep(0.5)
+    p.send_signal(signal.SIGTERM)  # on the ground a second one exits at once
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err
+    assert "Traceback" not in err and f"profile of agent 1 written to {prof}" in err
+    calls = {fn: st[1] for (path, _, fn), st in pstats.Stats(str(prof)).stats.items() if path.endswith("daemon.py")}
+    assert calls.get("tick", 0) >= 20  # 20 Hz for a few seconds

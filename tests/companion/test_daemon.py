@@ -747,3 +747,56 @@ def test_a_daemon_that_never_heard_the_ground_flies_on_without_it():
             assert f.phases() == {1: "FORMATION"}
             assert not f.daemons[1].link_checks.ground.on
     run(go())
+
+
+def test_subscribing_to_the_neighbours_only_decodes_only_the_schedules_in_neighbours():
+    async def go():
+        cfg = make_config()
+        cfg = cfg.model_copy(update={"transport": cfg.transport.model_copy(update={"subscribe": "neighbours"})})
+        async with Fleet(cfg) as f:
+            await f.formation()
+            await asyncio.sleep(1.0)
+            for i, d in f.daemons.items():
+                listens = set(d.ctrl.schedule_in_neighbours())
+                assert set(d.neighbours.links) == listens, i  # nobody else's STATE reached it
+            assert f.phases() == {i: "FORMATION" for i in f.ids}
+            assert f.formation_error() < 1.0
+    run(go())
+
+
+def test_subscribing_to_everyone_hears_every_agent():
+    async def go():
+        async with Fleet(make_config()) as f:
+            await f.takeoff()
+            await asyncio.sleep(0.5)
+            assert all(set(d.neighbours.links) == set(f.ids) - {i} for i, d in f.daemons.items())
+    run(go())
+
+
+def test_mocap_poses_reach_the_autopilot_at_most_at_mocap_forward_hz_and_the_estimator_takes_every_one():
+    from companion.vehicle.sim import SimVehicle
+
+    class Counting(SimVehicle):
+        forwarded = 0
+
+        def forward_mocap(self, pose) -> bool:
+            Counting.forwarded += 1
+            return True
+
+    async def go():
+        cfg = make_config()
+        cfg = cfg.model_copy(update={"mocap": cfg.mocap.model_copy(update={"driver": "zenoh"}),
+                                     "vehicle": cfg.vehicle.model_copy(update={"mocap_forward": "vision_position",
+                                                                               "mocap_forward_hz": 50.0})})
+        v = Counting(plant="ideal", T=cfg.T, home=np.zeros(3))
+        async with Fleet(cfg, ids=[1], vehicles={1: v}) as f:
+            d = f.daemons[1]
+            t0 = time.time() - 1.0
+            for n in range(100):  # one second of 100 Hz poses, in a burst: the rate is the poses' own clock
+                m = wire.Mocap(sender=1, seq=n, send_time=time.time(), frame=wire.Frame.ENU, meas_time=t0 + n * 0.01,
+                               position=(0.0, 0.0, 0.1 + 0.001 * n), quaternion=(1.0, 0.0, 0.0, 0.0))
+                f.ground.publish(keys.mocap(f.prefix, 1), m.encode())
+            await f.until(lambda: d.mocap.received == 100, 5, "every pose")
+            assert Counting.forwarded == 50
+            assert d.estimator.velocity()[2] == pytest.approx(0.1, abs=0.01)  # the fit over every pose: 1 mm / 10 ms
+    run(go())

@@ -68,3 +68,36 @@ def test_swarm_failsafes_are_read_from_the_daemon_logs(tmp_path):
                    "x INFO companion[2]: transition: FORMATION -> HOLD: SeparationViolation in FORMATION\n")
     facts = {1: [], 2: daemon_log_facts(log)["transitions"]}
     assert failsafes_of(facts) == {2: ["FORMATION -> HOLD: SeparationViolation in FORMATION"]}
+
+
+def test_sigterm_to_the_swarm_harness_stops_every_process_it_started(tmp_path):
+    import os
+    import signal
+    import time
+
+    p = subprocess.Popen([sys.executable, "-m", "sim_harness.cli", "swarm", "--out", str(tmp_path), "--duration",
+                          "60", "--no-figures", "--no-tls"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+    def children() -> set[int]:
+        out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(p.pid)], capture_output=True, text=True).stdout
+        return {int(x) for x in out.split()}
+
+    try:
+        end = time.monotonic() + 60
+        while len(children()) < 5 and time.monotonic() < end:  # the router and four daemons
+            time.sleep(0.2)
+        started = children()
+        assert len(started) >= 5
+        p.send_signal(signal.SIGTERM)
+        p.wait(60)
+        alive = set()
+        for pid in started:
+            try:
+                os.kill(pid, 0)
+                alive.add(pid)
+            except ProcessLookupError:
+                pass
+        assert alive == set()
+    finally:
+        if p.poll() is None:
+            p.kill()

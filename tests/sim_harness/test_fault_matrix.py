@@ -12,7 +12,6 @@ import pytest
 from companion.config import load_config
 from sim_harness import fault_matrix
 
-pytestmark = pytest.mark.slow
 
 
 def test_the_faults_command_writes_a_passing_row_and_a_figure_per_case(tmp_path):
