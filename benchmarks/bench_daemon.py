@@ -15,8 +15,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
-import re
 import signal
 import tempfile
 import time
@@ -25,20 +23,13 @@ from pathlib import Path
 from companion import wire
 from companion.config import load_config
 from companion.ctl import start_epoch
-from sim_harness.swarm import Swarm, in_mode, subset
+from sim_harness.swarm import Swarm, cpu_seconds, in_mode, rss_mb, subset
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-HZ = os.sysconf("SC_CLK_TCK")
 
 
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / HZ
 
 
-def rss_mb(pid: int) -> float:
-    m = re.search(r"VmRSS:\s+(\d+) kB", Path(f"/proc/{pid}/status").read_text())
-    return int(m.group(1)) / 1024
 
 
 async def fly(swarm: Swarm, duration: float) -> dict:

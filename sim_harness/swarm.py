@@ -170,7 +170,7 @@ class Swarm:
         self.routers.append(p)
         if i == 0:
             self.router = p
-        _wait_port(self.ports[i], 10.0)
+        wait_port(self.ports[i], 10.0)
         return p
 
     def kill_router(self, i: int, sig=signal.SIGKILL) -> None:
@@ -260,7 +260,8 @@ class Swarm:
         return sorted((self.out / "records").glob("*.mcap"))
 
 
-def _wait_port(port: int, timeout: float) -> None:
+def wait_port(port: int, timeout: float) -> None:
+    """Until something listens on loopback ``port`` (a router started); TimeoutError after ``timeout`` s."""
     end = time.time() + timeout
     while time.time() < end:
         with socket.socket() as s:
@@ -268,6 +269,24 @@ def _wait_port(port: int, timeout: float) -> None:
                 return
         time.sleep(0.05)
     raise TimeoutError(f"the zenoh router did not listen on port {port} within {timeout:.0f} s")
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of process ``pid`` (s), from /proc; None once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def rss_mb(pid: int) -> float | None:
+    """Resident memory of process ``pid`` (MB), from /proc; None once it is gone."""
+    try:
+        m = re.search(r"VmRSS:\s+(\d+) kB", Path(f"/proc/{pid}/status").read_text())
+    except OSError:
+        return None
+    return int(m.group(1)) / 1024 if m else None
 
 
 def in_mode(*modes):

@@ -19,7 +19,7 @@ import yaml
 from companion import wire
 from companion.config import TransportConfig
 from companion.transport.zenoh_transport import ZenohTransport
-from sim_harness.swarm import _wait_port, free_port, harness_transport
+from sim_harness.swarm import free_port, harness_transport, wait_port
 from tests.companion.daemon_harness import make_config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -139,7 +139,7 @@ class Router:
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.proc = Proc([sys.executable, "-m", "companion.transport.router", "--listen", self.endpoint])
-        _wait_port(self.port, 15.0)
+        wait_port(self.port, 15.0)
 
     def close(self) -> None:
         self.proc.close()

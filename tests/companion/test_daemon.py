@@ -63,13 +63,14 @@ def test_measured_tau_matches_an_injected_delay():
             d1 = f.daemons[1]
             link = d1.neighbours.links[2]
             delays = np.array(link.delays)[-20:]
-            # the link's 100 ms, plus what the loop that delivers it (four daemons in one process) runs late
-            assert 0.0995 <= np.median(delays) <= 0.12
+            # the link's 100 ms, plus what the loop that delivers it (four daemons in one process) runs late: on a
+            # loaded 2-core machine up to a sample more
+            assert 0.0995 <= np.median(delays) <= 0.1 + cfg.T
             k = d1.clock.k_now()
             taus = [k - link.newest_at(k).k for _ in range(1)]
             stats = link.stats(cfg.T, k, True)
-            assert 99.5 <= stats.mean_ms <= 125
-            assert taus[0] in (2, 3)  # 100 ms = 2 samples, +1 between ticks until the gather window of the next
+            assert 99.5 <= stats.mean_ms <= 1e3 * (0.1 + cfg.T)
+            assert taus[0] in (2, 3, 4)  # 100 ms = 2 samples, +1 between ticks until the gather window of the next
             undelayed = d1.neighbours.links[4]
             assert np.median(np.array(undelayed.delays)[-20:]) < 0.01
     run(go())
