@@ -2,7 +2,8 @@
 
     python benchmarks/bench_mesh.py [--agents 100] [--routers 3] [--duration 20] [--processes 4]
                                     [--in-degree 3] [--sessions agent|worker] [--decode after|live]
-                                    [--json FILE]
+                                    [--callback indirect|direct] [--congestion drop|block] [--no-express]
+                                    [--stagger] [--switch-interval S] [--router-config FILE] [--json FILE]
 
 No daemons and no vehicles: only the swarm's STATE traffic, as the daemons publish it with
 ``transport.subscribe: neighbours``. Starts R routers (``python -m companion.transport.router``, plain tcp
@@ -22,10 +23,16 @@ leave the process, so agents are spread over the workers round-robin and the rep
 Receivers stamp time.time() in zenoh's callback thread as the sample arrives (as ZenohTransport does) and
 keep the payload; after the run each is decoded and validated (wire.decode), and recv_time - send_time
 (one clock: one machine) and the sequence numbers per (receiver, sender) are kept (``--decode live``:
-decoded in the callback, as a daemon's handler does; on a small machine the GIL then costs latency). Loss = 1 - distinct samples received / samples the in-neighbours
-published. Reports one-way latency p50 / p99 / p99.9 / max (all edges, and the cross-router ones), loss,
+decoded in the callback, as a daemon's handler does; on a small machine the GIL then costs latency).
+Loss = 1 - distinct samples received / samples the in-neighbours published. Reports one-way latency p50 / p99 / p99.9 / max (all edges, and the cross-router ones), loss,
 messages per second published and delivered, and each router's and worker's CPU % of one core.
 Targets (the issue): p99 < 10 ms, loss < 0.1 %.
+
+The defaults are what companion does; the other flags find where the cost is: ``--congestion block`` and
+``--no-express`` (the publishers'), ``--router-config`` (e.g. larger ``transport/link/tx/queue`` sizes or
+``congestion_control/drop/wait_before_drop`` on the routers), ``--stagger`` (the STATEs spread over the tick
+instead of a burst of N on its instant), ``--callback direct`` and ``--switch-interval`` (the workers' own
+Python costs, which a swarm of separate computers does not have).
 
 Every subscriber is undeclared and every session closed before a worker exits (a live callback subscriber
 hangs the interpreter at exit); the routers and workers get SIGTERM should the benchmark itself be killed
@@ -115,12 +122,15 @@ def worker_main() -> int:
     from companion.transport.zenoh_transport import build_config
 
     spec = json.loads(sys.stdin.readline())
+    if spec.get("switch_interval"):
+        sys.setswitchinterval(spec["switch_interval"])  # how soon a callback thread waiting for the GIL gets it
     T, ticks = spec["T"], spec["ticks"]
     agents: list[int] = spec["agents"]
     router_of = {int(k): v for k, v in spec["router_of"].items()}
     endpoints: list[str] = spec["endpoints"]
     hears = {int(k): v for k, v in spec["in"].items()}
     prefix = spec["prefix"]
+    stagger, n_all = spec["stagger"], len(router_of)
 
     def open_session(router: int):
         tc = TransportConfig(mode="client", connect=[endpoints[router]], listen=[])
@@ -195,6 +205,10 @@ def worker_main() -> int:
                 time.sleep(d)
             late.append((time.time() - t_k) * 1e3)
             for a in agents:
+                if stagger:  # agent a publishes (a - 1) / n of a tick after the tick instant
+                    d = t_k + (a - 1) / n_all * T - time.time()
+                    if d > 0:
+                        time.sleep(d)
                 ang = 0.1 * a + 0.025 * k
                 now = time.time()
                 try:
@@ -251,7 +265,9 @@ def _pct(a: np.ndarray) -> dict:
 
 def run_mesh(agents: int = 100, routers: int = 3, duration: float = 20.0, processes: int = 4, *,
              in_degree: int = 3, sessions: str = "agent", decode: str = "after",
-             callback: str = "indirect", congestion: str = "drop", express: bool = True, T: float = 0.05, settle: float = 2.0, drain: float = 1.0,
+             callback: str = "indirect", congestion: str = "drop", express: bool = True,
+             switch_interval: float | None = None, stagger: bool = False, router_config: str | None = None,
+             T: float = 0.05, settle: float = 2.0, drain: float = 1.0,
              python: str = sys.executable, workdir: Path | None = None, log=print) -> dict:
     """Start the routers and workers, run ``duration`` s of traffic, end every process; the result dict."""
     n, R, P = agents, max(1, routers), max(1, min(processes, agents))
@@ -271,6 +287,8 @@ def run_mesh(agents: int = 100, routers: int = 3, duration: float = 20.0, proces
     try:
         for k in range(R):
             args = [python, "-m", "companion.transport.router", "--listen", endpoints[k]]
+            if router_config:
+                args += ["--zenoh-config", str(router_config)]
             for other in endpoints[:k]:
                 args += ["--connect", other]
             f = open(workdir / f"router{k + 1}.log", "w")
@@ -283,7 +301,8 @@ def run_mesh(agents: int = 100, routers: int = 3, duration: float = 20.0, proces
             spec = {"worker": w, "agents": mine, "in": {a: hears[a] for a in mine}, "router_of": router_of,
                     "endpoints": endpoints, "worker_router": w % R, "sessions": sessions, "prefix": PREFIX,
                     "T": T, "ticks": ticks, "drain": drain, "decode": decode, "callback": callback,
-                    "congestion": congestion, "express": express, "out": str(workdir / f"worker{w}")}
+                    "congestion": congestion, "express": express, "switch_interval": switch_interval,
+                    "stagger": stagger, "out": str(workdir / f"worker{w}")}
             f = open(workdir / f"worker{w}.log", "w")
             logs.append(f)
             p = subprocess.Popen([python, str(HERE), "--worker"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
@@ -344,7 +363,8 @@ def run_mesh(agents: int = 100, routers: int = 3, duration: float = 20.0, proces
         "agents": n, "routers": R, "processes": P, "sessions": sessions, "in_degree": in_degree, "edges": edges,
         "edges_cross_router": sum(1 for a in hears for j in hears[a] if router_of[a] != router_of[j]),
         "edges_in_process": local, "decode": decode, "callback": callback,
-        "congestion": congestion, "express": express, "duration_s": duration, "rate_hz": 1 / T, "transport": "tcp on loopback, no TLS",
+        "congestion": congestion, "express": express, "switch_interval_s": switch_interval or sys.getswitchinterval(),
+        "stagger": stagger, "router_config": router_config, "duration_s": duration, "rate_hz": 1 / T, "transport": "tcp on loopback, no TLS",
         "latency_ms": _pct(np.concatenate([cross, same])), "latency_cross_router_ms": _pct(cross),
         "latency_same_router_ms": _pct(same),
         "expected": n_exp, "received": n_got, "loss_percent": 100 * (1 - n_got / n_exp) if n_exp else None,
@@ -382,7 +402,8 @@ def print_report(r: dict) -> None:
           f"router(s), {r['transport']}, in-degree {r['in_degree']} ring ({r['edges']} edges, "
           f"{r['edges_cross_router']} across routers, {r['edges_in_process']} inside a process), "
           f"{r['rate_hz']:g} Hz, {r['duration_s']:g} s, decoded {r['decode']}, {r['callback']} callbacks, congestion "
-          f"{r['congestion']}, express {'on' if r['express'] else 'off'}")
+          f"{r['congestion']}, express {'on' if r['express'] else 'off'}, GIL switch interval "
+          f"{r['switch_interval_s'] * 1e3:g} ms{', staggered' if r['stagger'] else ', on the tick instant'}")
     for name, key in (("all edges", "latency_ms"), ("cross-router", "latency_cross_router_ms"),
                       ("same router", "latency_same_router_ms")):
         lat = r[key]
@@ -422,13 +443,23 @@ def main(argv=None) -> int:
                     help="the publishers' congestion control (drop: companion's)")
     ap.add_argument("--no-express", dest="express", action="store_false",
                     help="let zenoh batch the STATEs (companion publishes express)")
+    ap.add_argument("--switch-interval", type=float, metavar="S",
+                    help="the workers' sys.setswitchinterval (Python's default 0.005 s: a zenoh callback thread may "
+                         "wait that long for the GIL while the worker publishes)")
+    ap.add_argument("--stagger", action="store_true",
+                    help="spread the agents' STATEs over the tick (agent a at (a - 1) / N of it) instead of every "
+                         "agent on the tick instant, as daemons started with one epoch publish")
+    ap.add_argument("--router-config", metavar="FILE",
+                    help="a zenoh config (JSON5) for the routers, e.g. larger transport/link/tx/queue sizes")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args(argv)
     if args.agents < 3:
         ap.error("--agents must be at least 3")
     r = run_mesh(args.agents, args.routers, args.duration, args.processes, in_degree=args.in_degree,
                  sessions=args.sessions, decode=args.decode,
-                 callback=args.callback, congestion=args.congestion, express=args.express)
+                 callback=args.callback, congestion=args.congestion, express=args.express,
+                 switch_interval=args.switch_interval, stagger=args.stagger,
+                 router_config=args.router_config)
     print_report(r)
     if args.json:
         Path(args.json).write_text(json.dumps(r, indent=2))
