@@ -20,7 +20,7 @@ PROCESS_FILES = {
     "test_groundstation.py", "test_liveview.py", "test_plot.py", "test_record.py", "test_record_disk.py",
     "test_security.py", "test_timesync.py", "test_zenoh.py", "test_contract.py", "test_mavsdk_driver.py",
     "test_fault_matrix.py", "test_px4_standin.py", "test_px4_standin_hil.py", "test_swarm.py",
-    "test_systemd_units.py", "test_timequality.py", "test_paper_flights.py", "test_sim_mocap.py",
+    "test_systemd_units.py", "test_timequality.py", "test_paper_flights.py", "test_sim_mocap.py", "test_bench_swarm.py",
 }
 
 
