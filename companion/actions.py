@@ -13,6 +13,7 @@ from .vehicle.base import Vehicle, VehicleError
 
 log = logging.getLogger("companion")
 
+ACTION_WAIT_MAX = 3.0  # s a transition's actions wait for the previous one's (a MAVLink command ACKs in < 1 s)
 _MODE_ACTIONS = (S.Action.AUTOPILOT_TAKEOFF, S.Action.START_OFFBOARD, S.Action.AUTOPILOT_HOLD,
                  S.Action.AUTOPILOT_LAND)
 
@@ -49,6 +50,26 @@ async def carry_out(tr: S.Transition, vehicle: Vehicle, sm: S.FlightStateMachine
             elif tr.target not in (S.Phase.FAILSAFE_LAND, S.Phase.KILLED):
                 post(S.Error(f"{action.name} refused: {exc}"), str(exc))
             return
+
+
+async def after(previous: asyncio.Future | None, work) -> None:
+    """Run ``work`` once ``previous`` (an earlier transition's actions) has finished, however it ended.
+
+    Transitions' actions reach the vehicle in the order of the transitions. An offboard start still on its
+    way (FORMATION's, acknowledged late on a loaded link) when the loop stalls and the daemon holds must not
+    be acknowledged after the Hold: the vehicle would fly on in OFFBOARD while the daemon holds, and the
+    takeover check would call that a pilot. A transition with KILL does not wait. After ACTION_WAIT_MAX the
+    next actions go ahead anyway (each MAVSDK command has its own timeout too)."""
+    try:
+        if previous is not None and not previous.done():
+            done, _ = await asyncio.wait([previous], timeout=ACTION_WAIT_MAX)
+            if not done:
+                log.warning("the previous transition's actions are still running after %.0f s: going on "
+                            "without them", ACTION_WAIT_MAX)
+    except asyncio.CancelledError:
+        work.close()  # never started
+        raise
+    await work
 
 
 async def start_offboard(vehicle: Vehicle, retries: int) -> None:

@@ -30,7 +30,7 @@ import numpy as np
 
 from . import events, runtime
 from . import statemachine as S
-from .actions import Watchdog, carry_out
+from .actions import Watchdog, after, carry_out
 from .clock import SwarmClock
 from .commands import Commands
 from .config import SwarmConfig
@@ -92,6 +92,7 @@ class Daemon:
         self._arrived = asyncio.Event()
         self._pending: list[tuple[object, str]] = []  # (event, detail) raised outside the tick
         self.tasks: set[asyncio.Task] = set()
+        self._actions: asyncio.Future | None = None  # the last transition's actions (they run in order)
         self.exit_now = asyncio.Event()
         self._last_health = 0.0
         self.signals = 0
@@ -140,13 +141,16 @@ class Daemon:
         """Record a transition and carry out its actions on the vehicle."""
         self.event("transition", f"{tr.source.name} -> {tr.target.name}: {tr.reason}"
                     + (f" ({detail})" if detail else ""))
-        self.spawn(carry_out(tr, self.vehicle, self.sm, altitude=self.ctrl.altitude, clock=self.now,
-                              offboard_retries=self.cfg.vehicle.offboard_retries, post=self.post, event=self.event))
+        work = carry_out(tr, self.vehicle, self.sm, altitude=self.ctrl.altitude, clock=self.now,
+                         offboard_retries=self.cfg.vehicle.offboard_retries, post=self.post, event=self.event)
+        urgent = S.Action.KILL in tr.actions  # a kill waits for nothing
+        self._actions = self.spawn(work if urgent else after(self._actions, work))
 
-    def spawn(self, coro) -> None:
+    def spawn(self, coro) -> asyncio.Future:
         t = asyncio.ensure_future(coro)
         self.tasks.add(t)
         t.add_done_callback(self.tasks.discard)
+        return t
 
     # ----------------------------------------------------------------- tick
     async def tick(self, k: int, late: float) -> None:

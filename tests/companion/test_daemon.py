@@ -801,3 +801,34 @@ def test_mocap_poses_reach_the_autopilot_at_most_at_mocap_forward_hz_and_the_est
             assert Counting.forwarded == 50
             assert d.estimator.velocity()[2] == pytest.approx(0.1, abs=0.01)  # the fit over every pose: 1 mm / 10 ms
     run(go())
+
+
+def test_a_transitions_actions_reach_the_vehicle_after_the_previous_transitions():
+    """FORMATION's offboard start is slow to be acknowledged (a loaded link) and the loop stalls meanwhile:
+    FORMATION -> HOLD. The Hold must reach the vehicle after the offboard start, not before it, or the
+    vehicle flies on in OFFBOARD while the daemon holds (and calls that a pilot takeover)."""
+    import companion.statemachine as S
+    from companion.vehicle.sim import SimVehicle
+
+    class SlowOffboard(SimVehicle):
+        slow = False
+
+        async def start_offboard(self) -> None:
+            if self.slow:
+                await asyncio.sleep(0.8)
+            await super().start_offboard()
+
+    async def go():
+        cfg = make_config(hold_before_land=10.0)
+        v = SlowOffboard(plant="ideal", T=cfg.T, home=sim_vehicle(cfg, 1).home)
+        async with Fleet(cfg, ids=[1], vehicles={1: v}) as f:
+            await f.takeoff()
+            v.slow = True
+            await f.start()
+            await f.until_phase("FORMATION", 5)
+            f.daemons[1].post(S.LoopStalled(), "test: a stall while the offboard start is on its way")
+            await f.until_phase("HOLD", 2)
+            await asyncio.sleep(1.5)  # the slow offboard start has been acknowledged by now
+            assert f.phases() == {1: "HOLD"}
+            assert v.state().mode == AutopilotMode.HOLD
+    run(go())
