@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Prove the drone install on arm64 without a Pi: build a Debian bookworm arm64 root,
 # run deploy/install-drone.sh in it under qemu-user emulation, then run the drone's
-# commands there (config check, stability check, a 10 s daemon on the sim vehicle)
+# commands there (config check, stability check, the daemon on the sim vehicle for 10 s)
 # and report the install size, the import time, the tick cost and which
 # dependencies came as aarch64 wheels. Every timing is an emulated upper bound,
 # not a Pi figure. docs/deploy.md, "arm64, verified under emulation".
@@ -14,7 +14,8 @@
 #                         host is Debian, else http://deb.debian.org/debian)
 #   VERIFY_ARM64_SOURCE   tree (default: the working tree, as install-drone.sh installs it) or
 #                         head (git archive HEAD)
-#   VERIFY_ARM64_SECONDS  how long the daemon runs (default 10)
+#   VERIFY_ARM64_SECONDS  how long the daemon ticks once it is CONNECTED (default 10)
+#   VERIFY_ARM64_STARTUP  the most its start-up may take under emulation (default 180 s)
 #   VERIFY_ARM64_INSTALL  0: do not apt-get install missing host tools, fail instead
 # The host's package configuration is copied into the root at run time (apt sources,
 # apt's Acquire settings, /etc/pip.conf, /etc/xdg/pip, PIP_* and proxy variables, local
@@ -243,22 +244,55 @@ cfg.setdefault("logging", {})["record"] = False
 yaml.safe_dump(cfg, open(sys.argv[2], "w"), sort_keys=False)
 EOF
 chroot "$root" chown -R companion:companion "$run"
-say "a ${seconds} s daemon on the sim vehicle: companion --id 1 (as user companion)"
+# Under emulation the daemon needs longer than 10 s to start (seen: ~14 s from exec to CONNECTED), so a bare
+# `timeout -s TERM 10 companion ...` ends it before its first tick. It gets its start-up (at most
+# VERIFY_ARM64_STARTUP s) and then $seconds s of ticking, ended by SIGTERM as systemd ends it; `timeout`
+# stays as the outer bound. Exit 0 (the daemon's own on SIGTERM on the ground) or 124 counts.
+startup_max=${VERIFY_ARM64_STARTUP:-180}
+cat >"$root/opt/verify-arm64/bin/run-daemon" <<'EOF'
+#!/bin/sh
+# run-daemon DIR SECONDS STARTUP_MAX COMMAND...: start COMMAND in DIR (log: DIR/daemon.log), wait until it
+# is CONNECTED, let it tick SECONDS s, SIGTERM it; prints the start-up time to DIR/startup_s
+dir=$1 seconds=$2 startup_max=$3; shift 3
+cd "$dir" || exit 1
+rm -f startup_s
+t0=$(date +%s.%N)
+HOME=$dir "$@" >daemon.log 2>&1 &
+pid=$!
+deadline=$(( $(date +%s) + startup_max ))
+until grep -q -- '-> CONNECTED' daemon.log; do
+    if ! kill -0 "$pid" 2>/dev/null; then wait "$pid"; rc=$?; echo "run-daemon: the daemon exited $rc at start-up"; exit "$rc"; fi
+    if [ "$(date +%s)" -ge "$deadline" ]; then
+        echo "run-daemon: not CONNECTED after ${startup_max} s"; kill -TERM "$pid"; wait "$pid"; exit 125
+    fi
+    sleep 0.5
+done
+t1=$(date +%s.%N)
+echo "$t0 $t1" | awk '{printf "%.1f\n", $2 - $1}' >startup_s
+sleep "$seconds"
+kill -TERM "$pid"
+wait "$pid"
+EOF
+chmod +x "$root/opt/verify-arm64/bin/run-daemon"
+say "the daemon on the sim vehicle: companion --id 1 (as user companion), ${seconds} s once CONNECTED"
 rc=0
-inroot /bin/sh -c "cd $run && HOME=$run exec timeout -s TERM $seconds setpriv --reuid=companion --regid=companion --init-groups \
-    $venv/bin/companion --id 1 --config $run/paper_section4.yaml" >"$log/daemon.log" 2>&1 || rc=$?
+inroot timeout -s TERM $((startup_max + seconds + 60)) /opt/verify-arm64/bin/run-daemon "$run" "$seconds" "$startup_max" \
+    setpriv --reuid=companion --regid=companion --init-groups \
+    "$venv/bin/companion" --id 1 --config "$run/paper_section4.yaml" || rc=$?
+cp "$root$run/daemon.log" "$log/daemon.log" 2>/dev/null || true
 [ "$rc" = 0 ] || [ "$rc" = 124 ] || { tail -n 30 "$log/daemon.log" >&2; die "the daemon exited $rc (log: $log/daemon.log)"; }
 grep -q ' exit: {' "$log/daemon.log" || { tail -n 30 "$log/daemon.log" >&2; die "the daemon logged no exit line"; }
+t_daemon_startup=$(cat "$root$run/startup_s" 2>/dev/null || echo '?')
 
 # --- 4. the numbers ----------------------------------------------------------------------
 say "python -X importtime -c 'import companion.daemon' (one warm-up run, then the measured one)"
-vpy -c "import companion.daemon" >/dev/null 2>&1 || true
-t_import0=$(date +%s.%N)
+# the wall time of the whole process (interpreter start + import), taken inside the root
+import_wall=$(inroot /bin/sh -c "$venv/bin/python -c 'import companion.daemon' && a=\$(date +%s.%N) &&
+    $venv/bin/python -c 'import companion.daemon' && b=\$(date +%s.%N) && echo \"\$a \$b\" | awk '{printf \"%.2f\", \$2 - \$1}'")
 vpy -X importtime -c "import companion.daemon" 2>"$log/importtime.log"
-t_import1=$(date +%s.%N)
 
 say "aarch64 wheels: pip download --only-binary=:all: of each dependency at its installed version"
-vpy - "$log" <<'EOF' >"$log/wheels.txt" 2>&1 || true
+vpy - <<'EOF' >"$log/wheels.txt" 2>&1 || true
 import glob, importlib.metadata as md, os, subprocess, sys, tempfile
 names = ["numpy", "pydantic", "pydantic-core", "PyYAML", "eclipse-zenoh", "mavsdk", "mcap", "cryptography", "zstandard"]
 with tempfile.TemporaryDirectory() as d:
@@ -279,9 +313,10 @@ with tempfile.TemporaryDirectory() as d:
 EOF
 
 say "report"
-vpy - "$venv" "$log" "$((SECONDS - t_start))" "$t_stage2" "$t_apt" "$t_install" "$t_import0" "$t_import1" <<'EOF' |
+vpy - "$venv" "$out" "$((SECONDS - t_start))" "$t_stage2" "$t_apt" "$t_install" "$import_wall" \
+    "$t_daemon_startup" "$seconds" <<'EOF' |
 import glob, json, os, re, subprocess, sys, sysconfig
-venv, log, total_s, stage2, apt_s, install_s, t0, t1 = sys.argv[1:9]
+venv, log, total_s, stage2, apt_s, install_s, import_wall, startup_s, seconds = sys.argv[1:10]
 site = glob.glob(f"{venv}/lib/python3*/site-packages")[0]
 du = lambda p: int(subprocess.run(["du", "-sk", p], capture_output=True, text=True).stdout.split()[0]) / 1024
 print("arm64 (aarch64) under qemu-user emulation: every time below is an EMULATED UPPER BOUND, not a Pi figure")
@@ -289,10 +324,11 @@ print(f"python {sys.version.split()[0]} on {os.uname().machine}, {sysconfig.get_
 print(f"install size: site-packages {du(site):.0f} MB, whole venv {du(venv):.0f} MB")
 self_us = [int(m.group(1)) for m in (re.match(r"import time:\s+(\d+) \|", l) for l in open(f"{log}/importtime.log")) if m]
 print(f"import companion.daemon: {sum(self_us) / 1e6:.2f} s total (importtime, {len(self_us)} modules); "
-      f"the whole python process {float(t1) - float(t0):.2f} s")
+      f"python -c 'import companion.daemon', the whole process: {import_wall} s")
 line = next(l for l in reversed(open(f"{log}/daemon.log").read().splitlines()) if " exit: {" in l)
 e = json.loads(line.split(" exit: ", 1)[1])
 c, j = e["compute_ms"], e["jitter_ms"]
+print(f"daemon start-up, exec to CONNECTED: {startup_s} s; then {seconds} s ticking")
 print(f"daemon: {e['ticks']} ticks, {e['missed_deadlines']} missed deadlines; compute_ms p50 {c['p50']:.2f} p99 {c['p99']:.2f}; "
       f"jitter_ms p50 {j['p50']:.2f} p99 {j['p99']:.2f} max {j['max']:.2f} (T = 50 ms)")
 if not e["ticks"] > 0:
@@ -305,8 +341,9 @@ for meta in sorted(glob.glob(f"{site}/*.dist-info/WHEEL")):
     how = "built here from the project source" if direct else (
         "built here from an sdist" if any(re.search(r"-linux_aarch64$", t) for t in tags) else "wheel")
     print(f"  {dist}: {how} ({', '.join(tags)})")
-built = sorted(set(re.findall(r"Building wheel for (\S+)", open(f"{log}/install.log").read())))
-print("built from source by this run's pip install:", ", ".join(built) if built else "none")
+built = sorted(set(re.findall(r"Building wheel for (\S+)", open(f"{log}/install.log").read())) - {"companion"})
+print("dependencies built from source by this run's pip install:", ", ".join(built) if built else "none",
+      "(companion itself is always built from its source tree)")
 print("pip download --only-binary=:all: check:")
 print("".join("  " + l for l in open(f"{log}/wheels.txt")), end="")
 print(f"times (emulated): debootstrap --second-stage {stage2}, apt-get {apt_s} s, install-drone.sh {install_s} s; "
