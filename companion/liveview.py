@@ -37,6 +37,14 @@ Foxglove's default connection):
     mean error (the common offset taken out: what a free formation centre, k11 = 0, leaves); ``heard``,
     ``in_formation``, ``epoch_known``, ``drops`` (dropped messages by reason), and ``reason`` when Df is
     null: it needs every agent heard within 1 s, all in formation, and the START seen.
+``/swarm/log`` (``foxglove.Log``, at ``--rate``)
+    The swarm's events, for a Log panel: each agent's mode changes (a failsafe mode at level warning), a
+    HEALTH flag raised (warning) or cleared, an agent silent for 1 s and heard again, and every command
+    heard on the command key (its name, its target, a START's epoch), named by agent or ``ground``.
+
+``deploy/foxglove-layout.json`` (made by :func:`layout`, ``--write-layout FILE``) arranges these in a
+"live" tab and a flight record's channels (``/companion/tick``, ``/companion/event``,
+``/companion/health``) in a "record" tab: Foxglove, Layouts, Import from file.
 
 What it does not know, and does not do:
 
@@ -65,17 +73,18 @@ from __future__ import annotations
 import argparse
 import asyncio
 import importlib.util
+import json
 import logging
 import math
 import signal
 import socket
 import sys
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 
 import numpy as np
 
-from . import frames, keys, wire
+from . import frames, keys, security, wire
 from .config import ConfigError, SwarmConfig, load_config
 from .core.formation import sample
 from .ctl import FAILSAFE_MODES, MODE_LABELS, SwarmView
@@ -85,6 +94,7 @@ log = logging.getLogger("companion.liveview")
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 DEFAULT_RATE = 10.0  # Hz: the scene, the mocap and the Df channels
+LOG_KEEP = 1000  # log entries kept for /swarm/log between two publishes (the oldest go first)
 STALE_AFTER = 1.0  # s without a STATE (or a MOCAP pose): drawn as stale, left out of Df
 INSTALL_HINT = "pip install 'companion[view]'"
 
@@ -131,16 +141,65 @@ class LiveModel:
         self.names = {a.id: a.name or f"agent {a.id}" for a in cfg.agents}
         self.mocap: dict[int, tuple[wire.Mocap, np.ndarray, np.ndarray, float]] = {}
         self._h: OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self.logs: deque[dict] = deque(maxlen=LOG_KEEP)  # what /swarm/log has still to publish
+        self._modes: dict[int, int] = {}  # each agent's mode at its last STATE
+        self._flags: dict[int, int] = {}  # each agent's flags at its last HEALTH
+        self._stale: set[int] = set()  # agents reported silent
+
+    def _log(self, level: str, name: str, message: str, t: float | None = None) -> None:
+        self.logs.append({"time": self.clock() if t is None else t, "level": level, "name": name,
+                          "message": message})
 
     # ------------------------------------------------------------ network input (never raises)
     def on_state(self, key, payload, recv) -> int | None:
-        """The agent whose newest STATE this is, or None when it was dropped."""
-        return self._changed(self.view.states, self.view.on_state, key, payload, recv)
+        """The agent whose newest STATE this is, or None when it was dropped. A mode change is logged."""
+        agent = self._changed(self.view.states, self.view.on_state, key, payload, recv)
+        if agent is not None:
+            mode = int(self.view.states[agent][0].mode)
+            before = self._modes.get(agent)
+            self._modes[agent] = mode
+            if agent in self._stale:
+                self._stale.discard(agent)
+                self._log("info", self._who(agent), "heard again", recv)
+            if mode != before:
+                label = MODE_LABELS[_F(mode)]
+                text = f"mode {label}" if before is None else f"mode {MODE_LABELS[_F(before)]} -> {label}"
+                self._log("warning" if _F(mode) in FAILSAFE_MODES else "info", self._who(agent), text, recv)
+        return agent
 
     def on_health(self, key, payload, recv) -> int | None:
-        return self._changed(self.view.health, self.view.on_health, key, payload, recv)
+        """The agent whose newest HEALTH this is, or None. A flag raised or cleared is logged."""
+        agent = self._changed(self.view.health, self.view.on_health, key, payload, recv)
+        if agent is not None:
+            flags = int(self.view.health[agent][0].flags)
+            before = self._flags.get(agent, 0)
+            self._flags[agent] = flags
+            raised, cleared = flag_names(flags & ~before), flag_names(before & ~flags)
+            if raised:
+                self._log("warning", self._who(agent), "raised " + ", ".join(raised), recv)
+            if cleared:
+                self._log("info", self._who(agent), "cleared " + ", ".join(cleared), recv)
+        return agent
+
+    def _who(self, agent: int) -> str:
+        name = self.names.get(agent, "")
+        return f"agent {agent}" + (f" {name}" if name and name != f"agent {agent}" else "")
+
+    def check_stale(self, now: float) -> None:
+        """Log an agent that was heard and has gone silent (once, until it is heard again)."""
+        for agent, (_s, recv) in self.view.states.items():
+            if agent not in self._stale and now - recv > STALE_AFTER:
+                self._stale.add(agent)
+                self._log("warning", self._who(agent), f"no STATE for {STALE_AFTER:g} s", now)
 
     def on_cmd(self, key, payload, recv) -> None:
+        msg, _ = wire.safe_decode(wire.Kind.CMD, security.strip_signature(payload), now=recv)
+        if msg is not None:
+            cmd = wire.Command(msg.command).name
+            target = "every agent" if not msg.target else f"agent {msg.target}"
+            extra = f" at epoch {msg.epoch:.3f}" if msg.command == wire.Command.START and msg.epoch is not None else ""
+            self._log("info", "ground" if msg.sender == 0 else f"sender {msg.sender}",
+                      f"{cmd} to {target}{extra}", recv)
         before = (self.view.k0, tuple(self.view.sigma), id(self.view.formation))
         self.view.on_cmd(key, payload, recv)
         if (self.view.k0, tuple(self.view.sigma), id(self.view.formation)) != before:
@@ -318,7 +377,7 @@ class FoxglovePublisher:
 
     def __init__(self, cfg: SwarmConfig, context):
         import foxglove
-        from foxglove.channels import SceneUpdateChannel
+        from foxglove.channels import LogChannel, SceneUpdateChannel
 
         self.m = importlib.import_module("foxglove.messages")
         self.scene = SceneUpdateChannel("/swarm/scene", context=context)
@@ -329,6 +388,14 @@ class FoxglovePublisher:
         self.health = {a.id: ch(f"/agent/{a.id}/health", HEALTH_SCHEMA) for a in cfg.agents}
         self.mocap = {a.id: ch(f"/agent/{a.id}/mocap", MOCAP_SCHEMA) for a in cfg.agents}
         self.df = ch("/swarm/df", DF_SCHEMA)
+        self.log = LogChannel("/swarm/log", context=context)
+        self._levels = {"info": self.m.LogLevel.Info, "warning": self.m.LogLevel.Warning,
+                        "error": self.m.LogLevel.Error}
+
+    def publish_log(self, entry: dict) -> None:
+        m = self.m
+        self.log.log(m.Log(timestamp=m.Timestamp.from_epoch_secs(max(float(entry["time"]), 0.0)),
+                           level=self._levels[entry["level"]], message=entry["message"], name=entry["name"]))
 
     def _pose(self, p, q=(1.0, 0.0, 0.0, 0.0)):
         m = self.m
@@ -397,6 +464,10 @@ class LiveView:
             if now - recv <= STALE_AFTER:
                 self._guard(lambda agent=agent: self.pub.mocap[agent].log(self.model.mocap_json(agent, now)))
         self._guard(lambda: self.pub.df.log(self.model.df_json(now)))
+        self.model.check_stale(now)
+        while self.model.logs:
+            entry = self.model.logs.popleft()
+            self._guard(lambda entry=entry: self.pub.publish_log(entry))
 
     def _guard(self, fn) -> None:
         try:
@@ -405,6 +476,62 @@ class LiveView:
             self._errors += 1
             if self._errors == 1 or self._errors % 100 == 0:
                 log.exception("live view: publishing failed (%d so far)", self._errors)
+
+
+def layout(agents: list[int]) -> str:
+    """The Foxglove layout (JSON, made with foxglove-sdk's ``foxglove.layouts``) for a swarm of ``agents``:
+    a "live" tab on this view's channels and a "record" tab on a flight record's (companion.record).
+
+    live: the 3D scene (``/swarm/scene``, frame ``world``); Df and Df_rel (``/swarm/df``); each agent's
+    mode over time (``/agent/N/state.mode``); its mean delay per edge and its loop jitter
+    (``/agent/N/health``); the event log (``/swarm/log``). record: the agent's own Df_local and
+    |eps| per axis, its mode, its neighbours' delays (``/companion/tick``), its health and its events
+    (``/companion/event``)."""
+    import foxglove.layouts as fl
+
+    def split(direction, *items):
+        return fl.SplitContainer(direction=direction, items=[fl.SplitItem(proportion=w, content=c) for w, c in items])
+
+    def plot(title, *paths):
+        return fl.PlotPanel(title=title, config=fl.PlotConfig(paths=[fl.PlotSeries(value=v) for v in paths],
+                                                              show_legend=True))
+
+    def modes(title, *paths):
+        return fl.StateTransitionsPanel(title=title, config=fl.StateTransitionsConfig(
+            paths=[fl.StateTransitionsSeries(value=v, label=label) for label, v in paths]))
+
+    live = split(
+        "row",
+        (2, split("column",
+                  (3, fl.ThreeDeePanel(title="swarm (ENU, frame world)", config=fl.ThreeDeeConfig(
+                      follow_tf="world", topics={"/swarm/scene": fl.BaseRendererSceneUpdateTopicSettings(
+                          visible=True)}))),
+                  (2, fl.LogPanel(title="events", config=fl.LogConfig(topic_to_render="/swarm/log",
+                                                                      show_level=True))))),
+        (2, split("column",
+                  (1, plot("Df, Df_rel", "/swarm/df.df", "/swarm/df.df_rel")),
+                  (1, modes("modes", *((f"agent {a}", f"/agent/{a}/state.mode") for a in agents))),
+                  (1, plot("edge delay, mean ms", *(f"/agent/{a}/health.edges[:].mean_ms" for a in agents))),
+                  (1, plot("tick jitter p99, ms", *(f"/agent/{a}/health.jitter_p99_ms" for a in agents))))),
+    )
+    record = split(
+        "row",
+        (1, split("column",
+                  (1, plot("Df_local", "/companion/tick.Df_local")),
+                  (1, plot("eps_p per axis", *(f"/companion/tick.eps.p[{i}]" for i in range(3)))),
+                  (1, modes("mode", ("daemon", "/companion/tick.mode"), ("autopilot", "/companion/tick.vehicle.mode"))))),
+        (1, split("column",
+                  (1, plot("neighbour delay, ms", "/companion/tick.neighbours[:].delay_ms")),
+                  (1, plot("compute, wake lateness, ms", "/companion/tick.timing.compute_ms",
+                           "/companion/tick.timing.wake_late_ms")),
+                  (1, fl.RawMessagesPanel(title="events", config=fl.RawMessagesConfig(
+                      topic_path="/companion/event", expansion="all"))),
+                  (1, fl.RawMessagesPanel(title="health", config=fl.RawMessagesConfig(
+                      topic_path="/companion/health"))))),
+    )
+    made = fl.Layout(content=fl.TabContainer(tabs=[fl.TabItem(title="live", content=live),
+                                                   fl.TabItem(title="record", content=record)])).to_json()
+    return json.dumps(json.loads(made), indent=1)
 
 
 class ViewError(Exception):
@@ -478,6 +605,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--connect", action="append", metavar="ENDPOINT", help="zenoh endpoint (overrides the config)")
     ap.add_argument("--rate", type=float, default=DEFAULT_RATE, help=f"scene rate, Hz (default {DEFAULT_RATE:g})")
     ap.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGTERM)")
+    ap.add_argument("--write-layout", metavar="FILE",
+                    help="write the Foxglove layout for the config's agents to FILE ('-': stdout) and exit")
     return ap
 
 
@@ -500,6 +629,19 @@ def main(argv: list[str] | None = None) -> int:
         return _err(exc.first(), 2)
     if not available():
         return _err(f"the live view needs the foxglove-sdk package: {INSTALL_HINT}", 2)
+    if args.write_layout:
+        text = layout([a.id for a in cfg.agents]) + "\n"
+        if args.write_layout == "-":
+            sys.stdout.write(text)
+            return 0
+        try:
+            with open(args.write_layout, "w") as fh:
+                fh.write(text)
+        except OSError as exc:
+            return _err(f"cannot write the layout to {args.write_layout}: {exc.strerror or exc}", 1)
+        print(f"Foxglove layout for {cfg.n} agents written to {args.write_layout}: in Foxglove, Layouts -> "
+              f"Import from file", flush=True)
+        return 0
     from .logsetup import setup_logging
     from .security import SecurityError
     from .transport.base import TransportError

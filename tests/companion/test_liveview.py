@@ -223,3 +223,94 @@ def test_the_scene_entity_has_the_agent_its_target_and_its_mocap_marker():
     for x in (0.125, 0.375, 0.625, 0.875, 1.25, float(h.hp[0, slot, 0])):
         assert struct.pack("<d", x) in data
     assert b"agent-1" in data and b"1 uav1: formation" in data
+
+
+def test_mode_changes_flags_and_commands_reach_the_event_log():
+    model = LiveModel(make_config())
+    now = time.time()
+    model.on_state(keys.state(PREFIX, 2), state(2, k=1, mode=wire.FlightMode.HOVER), now)
+    model.on_state(keys.state(PREFIX, 2), state(2, k=2, mode=wire.FlightMode.HOVER), now)  # no change: no entry
+    model.on_state(keys.state(PREFIX, 2), state(2, k=3, mode=wire.FlightMode.HOLD), now)
+    model.on_health(keys.health(PREFIX, 2), health(2, flags=wire.HealthFlag.GEOFENCE_BREACH), now)
+    model.on_health(keys.health(PREFIX, 2), health(2), now)
+    cmd = wire.Cmd(sender=0, seq=0, send_time=now, command=wire.Command.LAND, target=2)
+    model.on_cmd(keys.cmd(PREFIX), cmd.encode(), now)
+    got = [(e["level"], e["name"], e["message"]) for e in model.logs]
+    assert got == [("info", "agent 2 uav2", "mode hover"), ("warning", "agent 2 uav2", "mode hover -> hold (failsafe)"),
+                   ("warning", "agent 2 uav2", "raised GEOFENCE_BREACH"),
+                   ("info", "agent 2 uav2", "cleared GEOFENCE_BREACH"), ("info", "ground", "LAND to agent 2")]
+
+
+def test_an_agent_gone_silent_is_logged_once_and_again_when_heard():
+    model = LiveModel(make_config())
+    t0 = time.time()
+    model.on_state(keys.state(PREFIX, 1), state(1), t0)
+    model.logs.clear()
+    model.check_stale(t0 + 2.0)
+    model.check_stale(t0 + 3.0)
+    model.on_state(keys.state(PREFIX, 1), state(1, k=2), t0 + 3.5)
+    assert [e["message"] for e in model.logs] == ["no STATE for 1 s", "heard again"]
+
+
+def test_bad_bytes_on_the_command_key_log_nothing():
+    model = LiveModel(make_config())
+    model.on_cmd(keys.cmd(PREFIX), b"\x00garbage", time.time())
+    assert not model.logs
+
+
+def test_the_event_log_reaches_foxglove_as_log_messages(router, view):
+    _proc, port = view
+    pub = Publisher(router.endpoint, lambda: [(keys.state(PREFIX, 3), state(3, mode=wire.FlightMode.FORMATION))],
+                    period=0.05)
+    pub.start()
+    try:
+        got = collect(port, ["/swarm/log"], until=lambda g: any(b"mode formation" in m for m in g["/swarm/log"]))
+    finally:
+        pub.stop()
+    assert any(b"mode formation" in m and b"agent 3" in m for m in got["/swarm/log"])  # foxglove.Log, protobuf
+
+
+def test_the_shipped_layout_is_the_one_the_view_makes_for_the_papers_swarm():
+    from companion.liveview import layout
+    from tests.conftest import EXAMPLES
+
+    from companion.config import load_config
+
+    shipped = (EXAMPLES.parent / "deploy" / "foxglove-layout.json").read_text()
+    cfg = load_config(EXAMPLES / "paper_section4.yaml")
+    assert shipped == layout([a.id for a in cfg.agents]) + "\n"
+
+
+def test_the_layout_names_only_channels_the_view_publishes_or_a_record_holds():
+    import re
+
+    import foxglove
+
+    from companion import record
+    from companion.liveview import FoxglovePublisher, layout
+
+    cfg = make_config()
+    text = layout([a.id for a in cfg.agents])
+    named = {re.match(r"/[A-Za-z0-9_/]+", v).group(0).rstrip("/")
+             for v in re.findall(r'"(/[^"]*)"', text)}
+    pub = FoxglovePublisher(cfg, foxglove.Context())
+    live = {"/swarm/scene", "/swarm/df", "/swarm/log"} | {ch.topic() for d in (pub.state, pub.health, pub.mocap)
+                                                          for ch in d.values()}
+    assert named and named <= live | set(record.CHANNELS), named - live - set(record.CHANNELS)
+    assert {"/swarm/scene", "/swarm/log", "/companion/tick", "/companion/event"} <= named
+
+
+def test_write_layout_writes_the_file_and_a_bad_path_is_one_error_line(tmp_path):
+    import subprocess
+
+    from tests.conftest import EXAMPLES
+
+    out = tmp_path / "layout.json"
+    cfgfile = str(EXAMPLES / "paper_section4.yaml")
+    p = subprocess.run([sys.executable, "-m", "companion.liveview", "--config", cfgfile, "--write-layout", str(out)],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and json.loads(out.read_text())["version"] == 1
+    p = subprocess.run([sys.executable, "-m", "companion.liveview", "--config", cfgfile, "--write-layout",
+                        str(tmp_path / "no" / "such" / "dir.json")], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1 and p.stderr.startswith("companion: error: liveview: cannot write the layout")
+    assert "Traceback" not in p.stderr
