@@ -4,6 +4,9 @@
 #   companion-router.service        the zenoh router: installed, enabled and started
 #   companion-mocap-bridge.service  the mocap bridge: installed, not enabled (set mocap.bridge
 #                                   first, then `systemctl enable --now companion-mocap-bridge`)
+#   companion-liveview.service      the Foxglove live view on ws://127.0.0.1:8765: installed,
+#                                   enabled and started; its layout for the config's agents in
+#                                   /etc/companion/foxglove-layout.json
 #
 #   sudo deploy/install-ground.sh path/to/swarm.yaml
 #
@@ -25,10 +28,15 @@ python3 -m venv /opt/companion/venv
 install -m 0644 "$cfg" /etc/companion/swarm.yaml
 install -m 0644 "$src/systemd/companion-router.service" /etc/systemd/system/companion-router.service
 install -m 0644 "$src/systemd/companion-mocap-bridge.service" /etc/systemd/system/companion-mocap-bridge.service
+install -m 0644 "$src/systemd/companion-liveview.service" /etc/systemd/system/companion-liveview.service
+/opt/companion/venv/bin/python -m companion.liveview --config /etc/companion/swarm.yaml \
+    --write-layout /etc/companion/foxglove-layout.json
 systemctl daemon-reload
 systemctl enable --now companion-router
+systemctl enable --now companion-liveview
 ln -sf /opt/companion/venv/bin/companion /usr/local/bin/companion
 echo "router running (companion-router.service); try: companion ctl status --config /etc/companion/swarm.yaml"
 echo "mocap bridge: set mocap.bridge in /etc/companion/swarm.yaml, then: systemctl enable --now companion-mocap-bridge"
-echo "live view and clock check beside the units: companion ground --config /etc/companion/swarm.yaml --no-router --no-bridge"
-echo "or, instead of the units (systemctl disable --now companion-router first): companion ground --config /etc/companion/swarm.yaml"
+echo "live view (companion-liveview.service): in Foxglove, open ws://localhost:8765 and import /etc/companion/foxglove-layout.json"
+echo "clock check beside the units: companion ground --config /etc/companion/swarm.yaml --no-router --no-bridge --no-view"
+echo "or, instead of the units (systemctl disable --now companion-router companion-liveview first): companion ground --config /etc/companion/swarm.yaml"

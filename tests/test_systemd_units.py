@@ -15,7 +15,8 @@ import pytest
 
 UNITS = Path(__file__).resolve().parents[1] / "systemd"
 DAEMON, ROUTER, BRIDGE = "companion@.service", "companion-router.service", "companion-mocap-bridge.service"
-ALL = (DAEMON, ROUTER, BRIDGE)
+VIEW = "companion-liveview.service"
+ALL = (DAEMON, ROUTER, BRIDGE, VIEW)
 MAX_EXPOSURE = 2.5
 ANALYZE = shutil.which("systemd-analyze")
 needs_analyze = pytest.mark.skipif(ANALYZE is None, reason="systemd-analyze is not installed")
@@ -85,7 +86,7 @@ def test_the_daemon_unit_says_a_restart_lands_on_an_airborne_vehicle_which_it_th
     assert "AIRBORNE" in comment and "connected in the air" in comment and "Hold" in comment
 
 
-@pytest.mark.parametrize("name", (ROUTER, BRIDGE))
+@pytest.mark.parametrize("name", (ROUTER, BRIDGE, VIEW))
 def test_the_ground_units_keep_no_capability_and_no_device(name):
     s = settings(name)
     assert s["CapabilityBoundingSet"] == [""] and s["AmbientCapabilities"] == [""]
