@@ -273,7 +273,7 @@ def router_config(directory: str | os.PathLike, prefix: str, agents: Iterable[in
                   listen: Iterable[str] = ("tls/0.0.0.0:7447",), connect: Iterable[str] = (),
                   verify_names: bool = True) -> dict[str, Any]:
     """A zenoh router's whole config (JSON, readable by ``zenohd -c`` and by ``companion.transport.router``)."""
-    from companion.transport.zenoh_transport import RX_MAX_MESSAGE_SIZE
+    from companion.transport.zenoh_transport import ROUTER_TX_QUEUE, RX_MAX_MESSAGE_SIZE
 
     ident = Identity(Path(directory).resolve(), ROUTER)
     return {
@@ -282,7 +282,8 @@ def router_config(directory: str | os.PathLike, prefix: str, agents: Iterable[in
         "connect": {"endpoints": list(connect)},
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"link": {"tls": tls_config(ident, listen=True, verify_names=verify_names),
-                               "rx": {"max_message_size": RX_MAX_MESSAGE_SIZE}}},
+                               "rx": {"max_message_size": RX_MAX_MESSAGE_SIZE},
+                               "tx": {"queue": ROUTER_TX_QUEUE}}},
         "access_control": access_control(prefix, agents),
     }
 

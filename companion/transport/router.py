@@ -20,7 +20,7 @@ import threading
 
 import zenoh
 
-from companion.transport.zenoh_transport import RX_MAX_MESSAGE_SIZE
+from companion.transport.zenoh_transport import ROUTER_TX_QUEUE, RX_MAX_MESSAGE_SIZE
 
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
 
@@ -34,6 +34,7 @@ def build_router_config(listen: list[str], connect: list[str] | None = None,
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
     # zenoh drops a message larger than this (the link stays up) instead of forwarding it
     conf.insert_json5("transport/link/rx/max_message_size", json.dumps(RX_MAX_MESSAGE_SIZE))
+    conf.insert_json5("transport/link/tx/queue", json.dumps(ROUTER_TX_QUEUE))  # the swarm's tick bursts
     return conf
 
 

@@ -50,6 +50,12 @@ MAX_PAYLOAD = 65536
 #: defragmentation, is dropped by zenoh itself, the link stays up. MAX_PAYLOAD plus as much again for the key,
 #: encoding, timestamp and attachment. Not applied to shared memory (same host; SHM is on by default).
 RX_MAX_MESSAGE_SIZE = 2 * MAX_PAYLOAD
+#: A router's outgoing queues (``transport/link/tx/queue``; zenoh 1.x defaults: 2 batches per priority, a
+#: DROP publication waits 1 ms for room). Every daemon publishes its STATE at the same tick instant, so a
+#: router receives the whole swarm's burst at once and, with the defaults, dropped 1.4 % of the STATEs of
+#: 100 agents on one router and 15 % across three (benchmarks/bench_mesh.py); with 16 batches and 5 ms
+#: it dropped 0 and 0.14 %. Routers only: a daemon's own publication must never wait (it is the tick).
+ROUTER_TX_QUEUE = {"size": {"data": 16}, "congestion_control": {"drop": {"wait_before_drop": 5000}}}
 #: ``subscribe(latest=True)``: samples waiting for the loop beyond which only the newest per key is kept.
 LATEST_BACKLOG = 64
 

@@ -384,3 +384,13 @@ def test_security_in_peer_mode_without_listen_endpoints_points_at_security_enabl
     text = (EXAMPLES / "paper_section4.yaml").read_text() + "\nsecurity:\n  enabled: true\n"
     with pytest.raises(ConfigError, match=r"security\.enabled: needs explicit tls/ transport\.listen"):
         parse_config_text(text)
+
+
+def test_the_secure_router_config_has_the_tick_burst_queues(tmp_path):
+    from companion.transport.zenoh_transport import ROUTER_TX_QUEUE
+
+    security.init_keys(tmp_path, [1, 2, 3, 4], prefix=PREFIX)
+    conf = security.router_config(tmp_path, PREFIX, [1, 2, 3, 4])
+    assert conf["transport"]["link"]["tx"]["queue"] == ROUTER_TX_QUEUE
+    z = zenoh.Config.from_json5(json.dumps(conf))  # zenoh takes it (and fills in the rest)
+    assert json.loads(z.get_json("transport/link/tx/queue/size/data")) == 16

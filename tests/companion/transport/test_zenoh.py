@@ -552,6 +552,19 @@ def test_the_router_config_caps_the_message_size_it_receives():
     assert json.loads(conf.get_json("transport/link/rx/max_message_size")) == RX_MAX_MESSAGE_SIZE
 
 
+def test_a_routers_queues_hold_a_whole_swarms_tick_burst():
+    from companion.transport.router import build_router_config
+
+    q = json.loads(build_router_config([ep(free_port())]).get_json("transport/link/tx/queue"))
+    assert q["size"]["data"] == 16 and q["congestion_control"]["drop"]["wait_before_drop"] == 5000
+    assert q["size"]["control"] == 2  # the other priorities keep zenoh's defaults
+
+
+def test_a_daemons_own_session_never_waits_to_publish():
+    q = json.loads(build_config(TransportConfig()).get_json("transport/link/tx/queue"))
+    assert q["congestion_control"]["drop"]["wait_before_drop"] == 1000 and q["size"]["data"] == 2  # zenoh's own
+
+
 def test_zenoh_drops_a_1_mb_message_and_the_link_keeps_delivering_normal_ones():
     """Over the network (shared memory off, as between two drones: on one host zenoh hands large payloads over
     in shared memory, where the limit does not apply) zenoh drops the 1 MB message itself, at defragmentation,
