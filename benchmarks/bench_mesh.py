@@ -2,7 +2,7 @@
 
     python benchmarks/bench_mesh.py [--agents 100] [--routers 3] [--duration 20] [--processes 4]
                                     [--in-degree 3] [--sessions agent|worker] [--decode after|live]
-                                    [--callback indirect|direct] [--congestion drop|block] [--no-express]
+                                    [--callback indirect|direct] [--congestion drop|block] [--express]
                                     [--stagger] [--switch-interval S] [--router-config FILE] [--json FILE]
 
 No daemons and no vehicles: only the swarm's STATE traffic, as the daemons publish it with
@@ -10,8 +10,8 @@ No daemons and no vehicles: only the swarm's STATE traffic, as the daemons publi
 on loopback, no TLS; router k listens on its own port and connects to every router before it, so R = 3 is
 a full mesh), then P worker processes. Agent a belongs to worker (a - 1) mod P and, in client mode, to
 router (a - 1) mod R. Each agent publishes a wire.State on companion.keys.state(prefix, a) at 1/T = 20 Hz
-(every agent on the same tick boundaries, as daemons started with one epoch do; express, congestion
-control DROP, as companion's transport publishes) with send_time = time.time() just before encoding, and
+(every agent on the same tick boundaries, as daemons started with one epoch do; batched, not express, with
+congestion control DROP, as companion's transport publishes STATE) with send_time = time.time() just before encoding, and
 subscribes to the STATE keys of its in-neighbours on a ring: a - 1, a + 1 (and a - 2 with in-degree 3).
 With R >= 2 the ring's neighbours sit on other routers, so the traffic crosses the mesh.
 
@@ -29,7 +29,7 @@ messages per second published and delivered, and each router's and worker's CPU 
 Targets (the issue): p99 < 10 ms, loss < 0.1 %.
 
 The defaults are what companion does; the other flags find where the cost is: ``--congestion block`` and
-``--no-express`` (the publishers'), ``--router-config`` (e.g. larger ``transport/link/tx/queue`` sizes or
+``--express`` (the publishers': how companion published STATE before), ``--router-config`` (e.g. larger ``transport/link/tx/queue`` sizes or
 ``congestion_control/drop/wait_before_drop`` on the routers), ``--stagger`` (the STATEs spread over the tick
 instead of a burst of N on its instant), ``--callback direct`` and ``--switch-interval`` (the workers' own
 Python costs, which a swarm of separate computers does not have).
@@ -265,7 +265,7 @@ def _pct(a: np.ndarray) -> dict:
 
 def run_mesh(agents: int = 100, routers: int = 3, duration: float = 20.0, processes: int = 4, *,
              in_degree: int = 3, sessions: str = "agent", decode: str = "after",
-             callback: str = "indirect", congestion: str = "drop", express: bool = True,
+             callback: str = "indirect", congestion: str = "drop", express: bool = False,
              switch_interval: float | None = None, stagger: bool = False, router_config: str | None = None,
              T: float = 0.05, settle: float = 2.0, drain: float = 1.0,
              python: str = sys.executable, workdir: Path | None = None, log=print) -> dict:
@@ -441,8 +441,8 @@ def main(argv=None) -> int:
                          "(as companion's transport subscribes); direct: in zenoh's network thread")
     ap.add_argument("--congestion", choices=["drop", "block"], default="drop",
                     help="the publishers' congestion control (drop: companion's)")
-    ap.add_argument("--no-express", dest="express", action="store_false",
-                    help="let zenoh batch the STATEs (companion publishes express)")
+    ap.add_argument("--express", action="store_true",
+                    help="publish the STATEs express, each alone (companion batches them)")
     ap.add_argument("--switch-interval", type=float, metavar="S",
                     help="the workers' sys.setswitchinterval (Python's default 0.005 s: a zenoh callback thread may "
                          "wait that long for the GIL while the worker publishes)")

@@ -2,9 +2,15 @@
 
 One :class:`ZenohTransport` per daemon owns one zenoh session:
 
-* ``publish`` uses one *express* publisher per key (declared lazily, cached)
-  with congestion control ``DROP``: a state that cannot be sent now is worth
+* ``publish`` uses one publisher per key (declared lazily, cached) with
+  congestion control ``DROP``: a state that cannot be sent now is worth
   nothing later, and the control loop must never block on the network.
+  STATE and HEALTH, which every agent publishes on the same tick instant, are
+  batched (zenoh's batching, 1 ms); everything else (CMD, MOCAP, clock sync)
+  is *express*. Express messages each take a queue slot of their own, so the
+  whole swarm's burst of express STATEs overflowed the routers' queues:
+  benchmarks/bench_mesh.py, 100 agents over 3 routers, lost 0.2 % express and
+  0 % batched, with a p99 of 20.6 ms express and 13.3 ms batched.
 * ``subscribe`` registers a zenoh callback that stamps the receive time with
   ``time.time()`` in the zenoh callback thread as the sample arrives, copies the
   payload to ``bytes`` and hands ``(key, payload, receive_time)`` to the asyncio
@@ -56,6 +62,15 @@ RX_MAX_MESSAGE_SIZE = 2 * MAX_PAYLOAD
 #: 100 agents on one router and 15 % across three (benchmarks/bench_mesh.py); with 16 batches and 5 ms
 #: it dropped 0 and 0.14 %. Routers only: a daemon's own publication must never wait (it is the tick).
 ROUTER_TX_QUEUE = {"size": {"data": 16}, "congestion_control": {"drop": {"wait_before_drop": 5000}}}
+#: The keys every agent publishes on each tick instant (companion.keys.state / health): batched, not express.
+BATCHED_KEYS = re.compile(r".*/agent/[^/]+/(state|health)")
+
+
+def express(key: str) -> bool:
+    """Whether ``key``'s publisher is express (sent at once, alone) or batched (see the module docstring)."""
+    return BATCHED_KEYS.fullmatch(key) is None
+
+
 #: ``subscribe(latest=True)``: samples waiting for the loop beyond which only the newest per key is kept.
 LATEST_BACKLOG = 64
 
@@ -311,7 +326,7 @@ class ZenohTransport(Transport):
                 pub = self._publishers.get(key)
                 if pub is None:
                     pub = session.declare_publisher(
-                        key, congestion_control=zenoh.CongestionControl.DROP, express=True)
+                        key, congestion_control=zenoh.CongestionControl.DROP, express=express(key))
                     self._publishers[key] = pub
             pub.put(bytes(payload))
         except Exception as exc:  # noqa: BLE001 - publish never raises
@@ -322,6 +337,14 @@ class ZenohTransport(Transport):
         self._count("published")
 
     def subscribe(self, key_expr: str, handler: Handler, latest: bool = False) -> None:
+        self._subscribe(key_expr, handler, latest, zenoh.Locality.ANY)
+
+    def subscribe_others(self, key_expr: str, handler: Handler, latest: bool = False) -> None:
+        """Without this session's own publications: zenoh delivers those from one of its threads, which
+        costs a GIL hand-over and a wake-up of the loop for each (a daemon's own STATE: one per tick)."""
+        self._subscribe(key_expr, handler, latest, zenoh.Locality.REMOTE)
+
+    def _subscribe(self, key_expr: str, handler: Handler, latest: bool, origin: zenoh.Locality) -> None:
         session = self._require_session(f"subscribe {key_expr!r}")
         loop = self._loop
         assert loop is not None
@@ -379,7 +402,7 @@ class ZenohTransport(Transport):
                 self._count("dropped_loop_closed")
 
         try:
-            sub = session.declare_subscriber(key_expr, on_sample)
+            sub = session.declare_subscriber(key_expr, on_sample, allowed_origin=origin)
         except Exception as exc:
             raise TransportError(f"cannot subscribe to {key_expr!r}: {_zmsg(exc)}") from None
         with self._lock:

@@ -565,6 +565,15 @@ def test_a_daemons_own_session_never_waits_to_publish():
     assert q["congestion_control"]["drop"]["wait_before_drop"] == 1000 and q["size"]["data"] == 2  # zenoh's own
 
 
+def test_state_and_health_are_batched_and_everything_else_is_express():
+    from companion import keys
+    from companion.transport.zenoh_transport import express
+
+    assert not express(keys.state("lab/swarm", 12)) and not express(keys.health("paper4", 3))
+    assert express(keys.cmd("paper4")) and express(keys.mocap("paper4", 3))
+    assert express("paper4/agent/3/statex") and express("paper4/ground/health")
+
+
 def test_zenoh_drops_a_1_mb_message_and_the_link_keeps_delivering_normal_ones():
     """Over the network (shared memory off, as between two drones: on one host zenoh hands large payloads over
     in shared memory, where the limit does not apply) zenoh drops the 1 MB message itself, at defragmentation,
