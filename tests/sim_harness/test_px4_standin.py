@@ -509,7 +509,7 @@ def test_mavsdk_land_and_disarm(flight: Flight):
     assert f.run(first(f.telemetry.subscribe_armed(), lambda a: not a), 10.0) is False
     assert f.px4.landed and not f.px4.armed
     assert f.px4.position_ned[2] == pytest.approx(0.0, abs=0.02)
-    assert any("auto disarm" in t for _, _, t in f.px4.statustexts)
+    assert any("auto disarm" in t for _, _, t in f.px4.statustexts), list(f.px4.statustexts)
 
 
 # --------------------------------------------------------------------------

@@ -1,5 +1,5 @@
 """The MAVSDK vehicle driver: pure frame conversions, then the real MAVSDK 4
-library against the PX4 stand-in (sim_harness/px4_standin.py)."""
+library against the PX4 stand-in (sim_harness/px4_standin)."""
 
 from __future__ import annotations
 
@@ -227,9 +227,9 @@ def test_parameter_checks(name, value, ok):
 # (pymavlink, PX4 SITL's port scheme: instance i sends to 14540 + i; the
 # driver's agent i + 1 listens there). Every wait is bounded.
 
-STANDIN = Path(__file__).resolve().parents[3] / "sim_harness" / "px4_standin.py"
+STANDIN = Path(__file__).resolve().parents[3] / "sim_harness" / "px4_standin"
 needs_standin = pytest.mark.skipif(
-    not STANDIN.exists(), reason="sim_harness/px4_standin.py does not exist yet: the MAVSDK driver is only "
+    not STANDIN.exists(), reason="sim_harness/px4_standin does not exist yet: the MAVSDK driver is only "
                                  "tested on pure conversions until the PX4 stand-in lands")
 
 FAST_LANDING = {"LNDMC_TRIG_TIME": 0.3, "COM_DISARM_LAND": 0.5}
