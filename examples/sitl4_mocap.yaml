@@ -71,10 +71,10 @@ control:                 # protocol (5) on an internal reference the vehicle tra
 
 mocap:
   driver: zenoh
-  rate_hz: 100
+  rate_hz: 50
   bridge:                # `companion mocap-bridge`: PX4's ground truth as mocap, in one ENU frame
     source: px4-sitl
-    rate_hz: 100
+    rate_hz: 50          # what the daemons forward to EKF2 (vehicle.mocap_forward_hz); 100 cost the saturated SITL machine ~10 % of a core
     origin: [47.397742, 8.545594, 489.4]   # lat, lon, alt of the frame's origin (SIH's default home)
   velocity_source: estimator # the slope of the poses (the hover then corrects PX4's own velocity estimate)
   velocity_window: 0.15      # s: SITL's ground truth comes in 1 cm steps (lat/lon in 1e-7 deg)

@@ -180,17 +180,29 @@ def derive_sitl_config(cfg: SwarmConfig, out: Path, port: int, origin, tls: bool
 
 
 class Truth:
-    """The ground truth the bridge publishes (MOCAP, ENU), kept per agent as (t, p)."""
+    """The ground truth the bridge publishes (MOCAP, ENU), kept per agent as (t, p).
+
+    The poses are kept as they arrive and decoded when :attr:`samples` is read (after the flight):
+    decoding 4 x 100 poses a second as they came cost the harness about 13 % of a core on a machine that
+    four SIH instances and their daemons already saturate."""
 
     def __init__(self, cfg: SwarmConfig):
         self.cfg = cfg
-        self.samples: dict[int, list[tuple[float, float, float, float]]] = {a.id: [] for a in cfg.agents}
+        self._samples: dict[int, list[tuple[float, float, float, float]]] = {a.id: [] for a in cfg.agents}
+        self._raw: list[tuple[str, bytes, float]] = []
 
     def on_mocap(self, key: str, payload: bytes, recv: float) -> None:
-        j = keys.agent_id(key)
-        msg, _ = wire.safe_decode(wire.Kind.MOCAP, payload, expected_id=j, now=recv)
-        if msg is not None and j in self.samples and msg.frame == wire.Frame.ENU:
-            self.samples[j].append((msg.meas_time, *msg.position))
+        self._raw.append((key, payload, recv))
+
+    @property
+    def samples(self) -> dict[int, list[tuple[float, float, float, float]]]:
+        raw, self._raw = self._raw, []
+        for key, payload, recv in raw:
+            j = keys.agent_id(key)
+            msg, _ = wire.safe_decode(wire.Kind.MOCAP, payload, expected_id=j, now=recv)
+            if msg is not None and j in self._samples and msg.frame == wire.Frame.ENU:
+                self._samples[j].append((msg.meas_time, *msg.position))
+        return self._samples
 
     def arrays(self, j: int) -> tuple[np.ndarray, np.ndarray]:
         s = np.asarray(self.samples[j], dtype=float).reshape(-1, 4)

@@ -108,3 +108,23 @@ def test_four_sih_instances_fly_the_mocap_path_mission(tmp_path):
     assert np.median(list(s["hover_wander_rms_m"].values())) < 0.07, s["hover_wander_rms_m"]
     assert s["Df"]["mean"] < 1.5 and s["Df"]["max"] < 4.0, s["Df"]
     assert all(n > 100 * 60 * 0.8 for n in s["samples"].values())  # the truth kept coming at ~100 Hz
+
+
+def test_the_truth_is_decoded_when_read_and_bad_or_foreign_poses_are_left_out():
+    import time
+
+    from companion import keys, wire
+
+    cfg = load_config(SITL_EXAMPLE)
+    truth = sitl.Truth(cfg)
+    pose = wire.Mocap(sender=2, seq=0, send_time=time.time(), frame=wire.Frame.ENU, meas_time=5.0,
+                      position=(1.0, 2.0, 3.0), quaternion=(1.0, 0.0, 0.0, 0.0))
+    ned = wire.Mocap(sender=2, seq=1, send_time=time.time(), frame=wire.Frame.NED, meas_time=6.0,
+                     position=(1.0, 2.0, 3.0), quaternion=(1.0, 0.0, 0.0, 0.0))
+    truth.on_mocap(keys.mocap("sitl4", 2), pose.encode(), time.time())
+    truth.on_mocap(keys.mocap("sitl4", 2), ned.encode(), time.time())  # not the shared ENU frame
+    truth.on_mocap(keys.mocap("sitl4", 3), pose.encode(), time.time())  # sender is not the key's agent
+    truth.on_mocap(keys.mocap("sitl4", 2), b"\x00garbage", time.time())
+    assert truth.samples[2] == [(5.0, 1.0, 2.0, 3.0)] and truth.samples[3] == []
+    t, p = truth.arrays(2)
+    assert list(t) == [5.0] and list(p[0]) == [1.0, 2.0, 3.0]
