@@ -35,6 +35,7 @@ log = logging.getLogger("companion")
 HEIGHT_P = 1.0  # height hold for axes = 2: v_z = HEIGHT_P (z_ref - z)
 HOLD_I_MAX = 0.3  # m/s: the most the hover's integral term (and its velocity-bias correction) may add
 HOLD_BIAS_TAU = 0.1  # s: low-pass of the autopilot's velocity-estimate bias the hover corrects
+H_BLOCK = 8  # samples of h(kappa) computed at once (controller.h)
 
 
 class BadAssignment(ValueError):
@@ -65,6 +66,7 @@ class FormationController:
         self._ref: tuple[np.ndarray, np.ndarray] | None = None  # control.mode reference: r_i = (p_r, v_r)
         self._ref_integral = np.zeros(self.dim)
         self._h_cache: dict[int, tuple] = {}
+        self._in_cache: dict[int, tuple[np.ndarray, dict[int, float]]] = {}  # id(A) -> (A, {j: a_ij})
 
     # ------------------------------------------------------------ formation
     def prepare_start(self, slots, hover_positions) -> None:
@@ -110,26 +112,34 @@ class FormationController:
         self.formation = FormationSequence((self.formation, new), (0.0, max(kappa, 1) * self.T), transition=2.0)
 
     def h(self, kappa: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """h(kappa) = (h_p, h_v, h_a) of every agent; the last few samples are cached (neighbours' repeat)."""
+        """h(kappa) = (h_p, h_v, h_a) of every agent. Sampled H_BLOCK samples at a time (one vectorised call
+        costs what one sample does; the next ticks need the next samples) and cached with the last few
+        (the neighbours' samples repeat)."""
         kappa = max(kappa, 0)
         hit = self._h_cache.get(kappa)
         if hit is not None and hit[0] is self.formation:
             return hit[1]
-        s = sample(self.formation, [kappa], self.T, exact=self.sc.exact)
-        value = (s.hp[0], s.hv[0], s.ha[0])
-        if len(self._h_cache) > 2 * self.cfg.delays.tau_max + 8:
-            self._h_cache.clear()
-        self._h_cache[kappa] = (self.formation, value)
-        return value
+        ks = range(kappa, kappa + H_BLOCK)
+        s = sample(self.formation, ks, self.T, exact=self.sc.exact)
+        keep = 2 * self.cfg.delays.tau_max + 8  # samples older than kappa that may still be asked for
+        if len(self._h_cache) > keep + H_BLOCK:
+            self._h_cache = {q: v for q, v in self._h_cache.items() if kappa - keep <= q < kappa}
+        for i, q in enumerate(ks):
+            self._h_cache[q] = (self.formation, (s.hp[i], s.hv[i], s.ha[i]))
+        return self._h_cache[kappa][1]
 
     def schedule_in_neighbours(self) -> list[int]:
         """Every agent j with a_ij > 0 in any graph of the schedule: whom this agent ever listens to."""
         return sorted({int(j) + 1 for g in self.sc.schedule.graphs for j in np.nonzero(g.A[self.i])[0]})
 
     def in_neighbours(self, kappa: int) -> dict[int, float]:
-        """{j: a_ij} of G(kappa)."""
+        """{j: a_ij} of G(kappa) (a fresh dict; worked out once per graph of the schedule)."""
         A = self.sc.schedule.adjacency_at(max(kappa, 0))
-        return {int(j) + 1: float(A[self.i, j]) for j in np.nonzero(A[self.i])[0]}
+        row = self._in_cache.get(id(A))
+        if row is None or row[0] is not A:
+            row = (A, {int(j) + 1: float(A[self.i, j]) for j in np.nonzero(A[self.i])[0]})
+            self._in_cache[id(A)] = row
+        return dict(row[1])
 
     # ------------------------------------------------------------ setpoints
     def formation_setpoint(self, k: int, p3, v3, now: float, v_vehicle=None):
@@ -143,9 +153,9 @@ class FormationController:
                 self._ref = (p3[:d].copy(), v3[:d].copy())
                 self._ref_integral = np.zeros(d)
             r_p, r_v, pulled = anchor(self._ref[0], self._ref[1], p3[:d], v3[:d], self.tracking.anchor)
-            eps_i = np.stack([r_p - hp[self.slot], r_v - hv[self.slot]])
+            eps_i = np.array([r_p - hp[self.slot], r_v - hv[self.slot]])
         else:
-            eps_i = np.stack([p3[:d] - hp[self.slot], v3[:d] - hv[self.slot]])
+            eps_i = np.array([p3[:d] - hp[self.slot], v3[:d] - hv[self.slot]])
         edges = self.neighbours.edges(k, self.in_neighbours(kappa), now)
         eps_n, a, nb_info = [], [], []
         for e in edges:
@@ -158,7 +168,7 @@ class FormationController:
             if e.used:
                 hpj, hvj, _ = self.h(e.sample.k - self.k0)  # h_j at the sender's own sample
                 m = self.sigma[e.j - 1]  # the neighbour's slot
-                eps_n.append(np.stack([e.sample.p[:d] - hpj[m], e.sample.v[:d] - hvj[m]]))
+                eps_n.append(np.array([e.sample.p[:d] - hpj[m], e.sample.v[:d] - hvj[m]]))
                 a.append(e.a)
             nb_info.append(info)
         u = agent_input(eps_i, ha[self.slot], np.array(eps_n).reshape(len(eps_n), 2, d), np.array(a),

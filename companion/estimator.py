@@ -8,6 +8,7 @@ about window / 2 (25 ms with the default 50 ms window).
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
@@ -26,7 +27,7 @@ class VelocityEstimator:
     def update(self, t: float, p) -> None:
         """Add a pose taken at time t; older-or-equal times are ignored."""
         p = np.asarray(p, dtype=float)
-        if not np.all(np.isfinite(p)) or not np.isfinite(t):
+        if not math.isfinite(t) or not all(map(math.isfinite, p.ravel().tolist())):  # (a 3-vector: no numpy call)
             return
         if self.samples and t <= self.samples[-1][0]:
             return

@@ -59,7 +59,7 @@ async def open_drivers(d) -> None:
     d.telemetry = Telemetry(d.transport, d.prefix, d.id, d.dim, clock=d.now, on_error=d.event)
     await d.transport.start()
     if cfg.transport.subscribe == "all":
-        d.transport.subscribe(K.all_states(d.prefix), d.on_state, latest=True)
+        d.transport.subscribe_others(K.all_states(d.prefix), d.on_state, latest=True)  # not our own STATE back
     else:  # only whom protocol (5) uses (docs/daemon.md, Traffic)
         for j in d.ctrl.schedule_in_neighbours():
             d.transport.subscribe(K.state(d.prefix, j), d.on_state, latest=True)

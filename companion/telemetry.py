@@ -9,6 +9,7 @@ the offsets HEALTH carries and START checks.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -28,17 +29,18 @@ class LoopStats:
     started: float = 0.0
 
     @staticmethod
-    def pct(d, q) -> float:
-        return float(np.percentile(np.asarray(d), q)) if d else float("nan")
+    def p50_p99_ms(d) -> dict:
+        """{"p50", "p99"} of ``d`` (s) in ms, from one percentile call."""
+        p50, p99 = (float(x) * 1e3 for x in np.percentile(np.asarray(d), (50, 99))) if d else (math.nan,) * 2
+        return {"p50": p50, "p99": p99}
 
     def summary(self) -> dict:
-        ms = 1e3
         return {
             "ticks": self.ticks, "missed_deadlines": self.missed,
-            "jitter_ms": {"p50": self.pct(self.lateness, 50) * ms, "p99": self.pct(self.lateness, 99) * ms,
-                          "max": (max(self.lateness) * ms) if self.lateness else float("nan")},
-            "compute_ms": {"p50": self.pct(self.compute, 50) * ms, "p99": self.pct(self.compute, 99) * ms},
-            "mocap_to_setpoint_ms": {"p50": self.pct(self.latency, 50) * ms, "p99": self.pct(self.latency, 99) * ms},
+            "jitter_ms": {**self.p50_p99_ms(self.lateness),
+                          "max": (max(self.lateness) * 1e3) if self.lateness else float("nan")},
+            "compute_ms": self.p50_p99_ms(self.compute),
+            "mocap_to_setpoint_ms": self.p50_p99_ms(self.latency),
         }
 
     def rate(self, now: float) -> float:
@@ -84,21 +86,22 @@ class Telemetry:
         self.seq = wire.SeqCounter()
         self.on_error = on_error or (lambda kind, detail: None)  # (event kind, detail): the daemon logs it
         self.missed_reported = 0  # missed deadlines at the last HEALTH
+        self._state_key = keys.state(prefix, agent_id)
 
     def state(self, k: int, meas_time: float, p3, v3, mode, flags: wire.HealthFlag) -> None:
-        d = self.dim
-        pos, vel = np.zeros(3), np.zeros(3)
-        pos[:d], vel[:d] = p3[:d], v3[:d]
+        d, pad = self.dim, (0.0,) * (3 - self.dim)  # axes = 2: z is 0 on the wire
         try:
             msg = wire.State(sender=self.id, seq=self.seq.next(wire.Kind.STATE), send_time=self.now(), k=k,
-                             meas_time=meas_time, dim=d, position=tuple(pos), velocity=tuple(vel), mode=mode,
-                             flags=flags)
-            self.transport.publish(keys.state(self.prefix, self.id), msg.encode())
+                             meas_time=meas_time, dim=d, position=(*map(float, p3[:d]), *pad),
+                             velocity=(*map(float, v3[:d]), *pad), mode=mode, flags=flags)
+            self.transport.publish(self._state_key, msg.encode())
         except (wire.WireError, ValueError) as exc:
             self.on_error("state_not_sent", str(exc))
 
-    def health(self, mode, flags: wire.HealthFlag, stats: LoopStats, clock_offset: float, edges) -> None:
-        s = stats.summary()
+    def health(self, mode, flags: wire.HealthFlag, stats: LoopStats, clock_offset: float, edges,
+               summary: dict | None = None) -> None:
+        """``summary``: ``stats.summary()`` if the caller has it already."""
+        s = stats.summary() if summary is None else summary
         try:
             msg = wire.Health(sender=self.id, seq=self.seq.next(wire.Kind.HEALTH), send_time=self.now(), mode=mode,
                               flags=flags, missed_deadlines=min(stats.missed, 2 ** 32 - 1),

@@ -323,13 +323,15 @@ def _f32(x: Any) -> Any:
 
 def _vec(v: Any, n: int) -> Any:
     try:
-        t = tuple(float(c) for c in v)
+        t = tuple(map(float, v))
     except (TypeError, ValueError):
         return v
     return t if len(t) == n else v
 
 
 def _as_enum(enum: type[IntEnum], v: Any) -> Any:
+    if type(v) is enum:  # already one (enum(v) would return v itself)
+        return v
     try:
         return enum(v)
     except (ValueError, TypeError):

@@ -37,6 +37,12 @@ class Transport(abc.ABC):
         ``latest``: every sample while the loop keeps up; once a backlog builds (a flood), only the newest
         per key waits for the loop, so a flood costs the loop one call per key per turn, not one per sample."""
 
+    def subscribe_others(self, key_expr: str, handler: Handler, latest: bool = False) -> None:
+        """As :meth:`subscribe`, without the samples this transport publishes itself (a daemon's own STATE
+        under the all-states wildcard, which it would only drop). A transport that cannot tell them apart
+        delivers them too: this default."""
+        self.subscribe(key_expr, handler, latest=latest)
+
     @abc.abstractmethod
     def declare_queryable(self, key: str, handler: QueryHandler) -> None:
         """Answer queries on key with handler(key, payload) -> reply payload (or None: no reply).

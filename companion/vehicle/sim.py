@@ -95,7 +95,7 @@ class SimVehicle(Vehicle):
         self._sp_a: np.ndarray | None = None
         self._sp_time = -np.inf
         self.setpoints_received = 0
-        self._task: asyncio.Task | None = None
+        self._timer: asyncio.Handle | None = None  # the plant's next step
         self._vz_fall = 0.0
         self._landed_since: float | None = None
 
@@ -103,17 +103,14 @@ class SimVehicle(Vehicle):
     async def connect(self, timeout: float) -> None:
         self._connected = True
         self._mode = AutopilotMode.HOLD
-        if self._task is None:
-            self._task = asyncio.create_task(self._run(), name="sim-vehicle")
+        if self._timer is None:
+            loop = asyncio.get_running_loop()
+            self._timer = loop.call_soon(self._run, loop)
 
     async def close(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except asyncio.CancelledError:
-                pass
-            self._task = None
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
 
     def _check_link(self, what: str) -> None:
         if not self._link or not self._connected:
@@ -268,12 +265,12 @@ class SimVehicle(Vehicle):
                     self._mode = AutopilotMode.HOLD
                     self._landed_since = None
 
-    async def _run(self) -> None:
-        next_t = time.monotonic()
-        while True:
-            next_t += self.dt
-            try:
-                self._step()
-            except Exception:  # pragma: no cover - a plant bug must not kill the stand-in silently
-                log.exception("sim vehicle step failed")
-            await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+    def _run(self, loop: asyncio.AbstractEventLoop, t: float | None = None) -> None:
+        """The plant's step due at ``t`` (the first: now), and a timer for the next one at t + dt (a timer, not
+        a task that sleeps: one wake-up of the loop per step instead of two)."""
+        t = loop.time() if t is None else t
+        try:
+            self._step()
+        except Exception:  # pragma: no cover - a plant bug must not kill the stand-in silently
+            log.exception("sim vehicle step failed")
+        self._timer = loop.call_at(t + self.dt, self._run, loop, t + self.dt)

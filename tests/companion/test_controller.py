@@ -107,3 +107,33 @@ def test_the_reference_starts_from_the_vehicle_and_restarts_after_a_pause():
     c.idle()
     _, info, _ = c.formation_setpoint(2, np.array([-1.0, 0.0, 0.5]), np.zeros(3), now=0.1)
     assert np.allclose(info["ref"]["p"], [-1.0, 0.0])
+
+
+def test_h_sampled_in_blocks_is_the_formation_sample_at_every_kappa_also_after_a_formation_change():
+    """h(kappa) is computed H_BLOCK samples at a time and cached: each value is sample()'s own at that kappa,
+    in any order of asking (a neighbour's older sample, a jump ahead), and a new formation is never answered
+    from the old one's cache."""
+    c = controller()
+    c.begin(0)
+
+    def expect(kappa):
+        s = sample(c.formation, [max(kappa, 0)], c.T, exact=c.sc.exact)
+        return s.hp[0], s.hv[0], s.ha[0]
+
+    for kappa in [0, 1, 2, 9, 7, 3, -1, 40, 38, 500, 41, 5, 1000, 999, 1001]:
+        for got, want in zip(c.h(kappa), expect(kappa)):
+            assert np.array_equal(got, want), kappa
+    assert len(c._h_cache) <= 2 * c.cfg.delays.tau_max + 8 + 2 * 8  # bounded however it is asked
+    c.set_formation(CIRCLE, 1010)
+    for kappa in [1000, 1001, 1020, 1100]:
+        for got, want in zip(c.h(kappa), expect(kappa)):
+            assert np.array_equal(got, want), kappa
+
+
+def test_in_neighbours_is_a_fresh_dict_of_the_graph_at_kappa():
+    c = controller()
+    a = c.in_neighbours(0)
+    A = c.sc.schedule.adjacency_at(0)
+    assert a == {int(j) + 1: float(A[0, j]) for j in np.nonzero(A[0])[0]}
+    a[99] = 1.0  # the caller's to change
+    assert 99 not in c.in_neighbours(0)

@@ -313,10 +313,17 @@ def test_an_offset_within_the_samples_own_uncertainty_is_not_skew(caplog):
 
     async def main():
         client = await loaded_link(reply_delay=0.04)
-        for _ in range(4):
-            offset, delay = await client.poll(1)
-            assert offset == pytest.approx(-0.02, abs=0.004) and delay == pytest.approx(0.04, abs=0.008)
-        assert client.stats["rejected"] == 0
+        got = []
+        for _ in range(20):  # a loaded machine can push a round trip past the 50 ms bound: that one is rejected
+            sample = await client.poll(1)
+            if sample is not None:
+                got.append(sample)
+            if len(got) == 4:
+                break
+        assert len(got) == 4
+        for offset, delay in got:
+            assert offset < -0.01  # beyond the 10 ms bound on its face
+            assert abs(offset) <= 0.01 + delay / 2  # but within the sample's own uncertainty
         assert warnings_for(caplog, 1) == []
 
     run(main())

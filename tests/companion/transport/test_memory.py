@@ -208,3 +208,18 @@ def test_query_and_queryables():
         assert a.stats["dropped"] == 1
 
     run(main())
+
+
+def test_subscribe_others_on_a_transport_that_cannot_tell_delivers_its_own_too():
+    """The base Transport's subscribe_others is subscribe (the receiver drops its own STATE itself)."""
+    async def main():
+        bus = MemoryBus()
+        (a,) = await started(bus, "a")
+        got = []
+        a.subscribe_others(keys.all_states("m"), lambda k, p, t: got.append(p))
+        a.publish(keys.state("m", 1), b"own")
+        await settle()
+        assert got == [b"own"]
+        await a.close()
+
+    run(main())

@@ -224,6 +224,28 @@ def test_four_transports_see_each_other_with_a_wildcard():
     run(main())
 
 
+def test_subscribe_others_hears_every_session_but_its_own():
+    """A daemon's all-states subscription without its own STATE: zenoh would hand that back from one of its
+    threads, a GIL hand-over and a wake-up of the loop each tick, only for the daemon to drop it."""
+    async def main():
+        async with two_transports() as (a, b):
+            others, every = set(), set()
+            a.subscribe_others(keys.all_states(PREFIX), lambda k, p, _t: others.add(keys.agent_id(k)))
+            a.subscribe(keys.all_states(PREFIX), lambda k, p, _t: every.add(keys.agent_id(k)))
+
+            def tick():
+                a.publish(keys.state(PREFIX, 1), b"from-a")
+                b.publish(keys.state(PREFIX, 2), b"from-b")
+
+            assert await eventually(lambda: every == {1, 2}, tick=tick), every
+            for _ in range(5):
+                tick()
+                await asyncio.sleep(0.02)
+            assert others == {2}
+
+    run(main())
+
+
 def test_publish_never_raises_and_counts_errors():
     async def main():
         (c,) = mesh_configs(1)
