@@ -192,11 +192,20 @@ def cmd_sitl(args) -> int:
         if not sep or not name.strip():
             print(f"sim-harness: error: --param {kv!r}: expected NAME=NUMBER", file=sys.stderr)
             return 2
+    if args.rt is not None:
+        from .swarm import check_realtime
+
+        try:
+            check_realtime(args.rt)
+        except ValueError as exc:
+            print(f"sim-harness: error: --rt: {exc}", file=sys.stderr)
+            return 2
     results = []
     for r in range(args.runs):
         out = Path(args.out) / f"run{r + 1}" if args.runs > 1 else Path(args.out)
         s = sitl.run(cfg, out, args.duration, px4=str(build_dir), hover=args.hover,
-                     make_figures=not args.no_figures, params=params, tls=not args.no_tls, profile=args.profile)
+                     make_figures=not args.no_figures, params=params, tls=not args.no_tls, profile=args.profile,
+                     rt_priority=args.rt)
         results.append(s)
         df = s.get("Df", {})
         wander = s.get("hover_wander_rms_m", {})
@@ -282,6 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--runs", type=int, default=1, metavar="N", help="fly the mission N times (default 1)")
     st.add_argument("--profile", action="store_true",
                     help="each daemon profiles its flight (companion --profile): OUT/agentN.prof")
+    st.add_argument("--rt", type=int, nargs="?", const=10, default=None, metavar="PRIO",
+                    help="run the daemons at SCHED_FIFO priority PRIO (default 10), as companion@.service does "
+                         "(needs root or CAP_SYS_NICE)")
     st.add_argument("--px4", metavar="DIR", help="the PX4 build directory (default: $PX4_SITL)")
     st.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="a PX4 parameter for every instance, over the harness's mocap set (repeatable)")

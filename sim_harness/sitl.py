@@ -445,15 +445,17 @@ def write_truth_csv(truth: Truth, path: Path) -> None:
 
 def run(cfg: SwarmConfig, out: Path, duration: float, *, px4: str | None = None, hover: float = 8.0,
         origin=(47.397742, 8.545594, 489.4), make_figures: bool = True,
-        params: dict[str, float] | None = None, tls: bool = True, profile: bool = False) -> dict:
+        params: dict[str, float] | None = None, tls: bool = True, profile: bool = False,
+        rt_priority: int | None = None) -> dict:
     """One SITL mission; returns (and writes to DIR/summary.json) its numbers. ``profile``: each daemon
-    writes DIR/agentN.prof (companion --profile)."""
+    writes DIR/agentN.prof (companion --profile); ``rt_priority``: the daemons at SCHED_FIFO (Swarm)."""
     build_dir = px4_build(px4)
     out.mkdir(parents=True, exist_ok=True)
     spawn = spawn_points(cfg)
-    swarm = SitlSwarm(cfg, out, build_dir, origin, spawn, params, tls=tls, profile=profile)
+    swarm = SitlSwarm(cfg, out, build_dir, origin, spawn, params, tls=tls, profile=profile, rt_priority=rt_priority)
     truth = Truth(cfg)
     summary: dict = {"config": cfg.swarm, "agents": cfg.n, "duration_s": duration, "px4_build": build_dir.name,
+                     "daemons_sched_fifo": rt_priority,
                      "spawn_enu": spawn.tolist(), "px4_params": swarm.params, "ok": False}
     tl: dict = {}
     try:

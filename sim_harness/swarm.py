@@ -116,14 +116,29 @@ def subset(cfg: SwarmConfig, n: int) -> SwarmConfig:
     return parse_config(data)
 
 
+def check_realtime(priority: int) -> None:
+    """ValueError naming the problem unless a child can be run at SCHED_FIFO ``priority`` here."""
+    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if not lo <= priority <= hi:
+        raise ValueError(f"real-time priority {priority}: SCHED_FIFO priorities are {lo}..{hi}")
+    try:
+        subprocess.run(["true"], check=True, timeout=10,
+                       preexec_fn=lambda: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority)))
+    except (subprocess.SubprocessError, OSError) as exc:
+        raise ValueError(f"cannot run the daemons at SCHED_FIFO {priority} here (needs root or CAP_SYS_NICE): "
+                         f"{exc}") from None
+
+
 class Swarm:
     """Processes of one harness run; ``close()`` always ends every one of them."""
 
     def __init__(self, cfg: SwarmConfig, out: Path, *, python: str = sys.executable, env: dict | None = None,
                  keep_vehicles: bool = False, tls: bool = True, routers: int = 1, mode: str | None = None,
-                 profile: bool = False):
+                 profile: bool = False, rt_priority: int | None = None):
         """``routers``: how many routers (2: redundant, see redundant_transport); ``mode``: the daemons'
-        zenoh mode (default client with one router, peer with more)."""
+        zenoh mode (default client with one router, peer with more); ``rt_priority``: run the daemons at
+        SCHED_FIFO with this priority, set before exec as ``companion@.service`` does
+        (``CPUSchedulingPolicy=fifo``; needs root or CAP_SYS_NICE)."""
         self.cfg = cfg
         self.out = out
         out.mkdir(parents=True, exist_ok=True)
@@ -139,6 +154,9 @@ class Swarm:
         self.router: subprocess.Popen | None = None
         self.agents: dict[int, subprocess.Popen] = {}
         self.profile = profile  # each daemon writes OUT/agentN.prof (companion --profile)
+        if rt_priority is not None:
+            check_realtime(rt_priority)
+        self.rt_priority = rt_priority
         self._logs = []
 
     def connect(self) -> list[str]:
@@ -205,9 +223,13 @@ class Swarm:
         self._logs.append(log)
         extra = ["--profile", str(self.out / f"agent{i}.prof")] if self.profile else []
         p = subprocess.Popen([self.python, "-m", "companion.cli", "--id", str(i), "--config", str(self.config_path),
-                              *extra], stdout=log, stderr=subprocess.STDOUT, env=self.env)
+                              *extra], stdout=log, stderr=subprocess.STDOUT, env=self.env,
+                             preexec_fn=None if self.rt_priority is None else self._realtime)
         self.agents[i] = p
         return p
+
+    def _realtime(self) -> None:  # in the child, before exec: every thread the daemon makes inherits it
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
 
     async def command(self, command: wire.Command, **kw) -> None:
         await send(self.load(), command, connect=self.connect(), **kw)

@@ -105,3 +105,33 @@ def test_losing_a_router_leaves_peer_daemons_hearing_each_other(two_router_swarm
     assert set(heard) == set(s.agents)
     for j, g in heard.items():
         assert g["gap_ms"] < s.cfg.safety.neighbour_timeout * 1e3, (j, g)
+
+
+def test_a_real_time_priority_out_of_range_is_refused_naming_the_range():
+    from sim_harness.swarm import check_realtime
+
+    with pytest.raises(ValueError, match=r"real-time priority 0: SCHED_FIFO priorities are 1\.\.99"):
+        check_realtime(0)
+
+
+def test_the_daemons_run_at_the_real_time_priority_asked_for(tmp_path):
+    """As companion@.service's CPUSchedulingPolicy=fifo: set in the child before exec."""
+    import os
+    import stat
+
+    from sim_harness.swarm import check_realtime
+
+    try:
+        check_realtime(10)
+    except ValueError as exc:
+        pytest.skip(str(exc))
+    fake = tmp_path / "python"  # stands in for the interpreter: reports its own scheduling and exits
+    fake.write_text("#!/bin/sh\nexec python3 -c 'import os; print(os.sched_getscheduler(0), "
+                    "os.sched_getparam(0).sched_priority)'\n")
+    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
+    swarm = Swarm(make_config(), tmp_path / "out", python=str(fake), rt_priority=10, tls=False)
+    try:
+        swarm.start_agent(1).wait(30)
+    finally:
+        swarm.close()
+    assert (tmp_path / "out" / "agent1.log").read_text().split() == [str(os.SCHED_FIFO), "10"]
