@@ -57,11 +57,13 @@ MAX_PAYLOAD = 65536
 #: encoding, timestamp and attachment. Not applied to shared memory (same host; SHM is on by default).
 RX_MAX_MESSAGE_SIZE = 2 * MAX_PAYLOAD
 #: A router's outgoing queues (``transport/link/tx/queue``; zenoh 1.x defaults: 2 batches per priority, a
-#: DROP publication waits 1 ms for room). Every daemon publishes its STATE at the same tick instant, so a
-#: router receives the whole swarm's burst at once and, with the defaults, dropped 1.4 % of the STATEs of
-#: 100 agents on one router and 15 % across three (benchmarks/bench_mesh.py); with 16 batches and 5 ms
-#: it dropped 0 and 0.14 %. Routers only: a daemon's own publication must never wait (it is the tick).
-ROUTER_TX_QUEUE = {"size": {"data": 16}, "congestion_control": {"drop": {"wait_before_drop": 5000}}}
+#: DROP publication waits 1 ms for room). Every daemon publishes its STATE on the same tick instant, so a
+#: router receives the whole swarm's burst at once: 16 data batches hold it (benchmarks/bench_mesh.py, 100
+#: agents over 3 routers, batched STATE: 0 lost). The 1 ms wait stays zenoh's: the router waits in the
+#: thread that forwards, so a longer wait would let one slow subscriber (a starved process, a bad radio
+#: link) hold up every other agent's states -- one fault cascading through the swarm. Routers only: a
+#: daemon's own publication must never wait (it is the tick).
+ROUTER_TX_QUEUE = {"size": {"data": 16}}
 #: The keys every agent publishes on each tick instant (companion.keys.state / health): batched, not express.
 BATCHED_KEYS = re.compile(r".*/agent/[^/]+/(state|health)")
 

@@ -578,8 +578,10 @@ def test_a_routers_queues_hold_a_whole_swarms_tick_burst():
     from companion.transport.router import build_router_config
 
     q = json.loads(build_router_config([ep(free_port())]).get_json("transport/link/tx/queue"))
-    assert q["size"]["data"] == 16 and q["congestion_control"]["drop"]["wait_before_drop"] == 5000
+    assert q["size"]["data"] == 16
     assert q["size"]["control"] == 2  # the other priorities keep zenoh's defaults
+    # and so does the wait before a drop: a longer one lets one slow subscriber hold up the others
+    assert q["congestion_control"]["drop"]["wait_before_drop"] == 1000
 
 
 def test_a_daemons_own_session_never_waits_to_publish():
