@@ -171,7 +171,8 @@ def union_adjacency(adjacencies) -> np.ndarray:
     return np.sum([np.asarray(A, dtype=float) for A in adjacencies], axis=0)
 
 
-def windows_have_spanning_tree(schedule: Schedule, window: int) -> tuple[bool, int | None]:
+def windows_have_spanning_tree(schedule: Schedule, window: int,
+                               _unions: dict[frozenset, bool] | None = None) -> tuple[bool, int | None]:
     """Theorem 1 (ii) for windows of ``window`` samples.
 
     Checks that the union of G(k) over *every* window [k, k + window) has a
@@ -179,14 +180,20 @@ def windows_have_spanning_tree(schedule: Schedule, window: int) -> tuple[bool, i
     enough, for a non-repeating one every start up to the end of the
     sequence (after it the last graph holds for ever and must have a
     spanning tree by itself). Returns (ok, first failing start sample).
+    Each distinct set of graphs is checked once (``_unions``: the verdicts so far, shared by
+    :func:`min_spanning_window`'s calls); a schedule has few such sets, a period many windows.
     """
     if window < 1:
         raise ValueError("window must be at least one sample")
+    unions = {} if _unions is None else _unions
     starts = range(schedule.period)
     for k0 in starts:
         ks = np.arange(k0, k0 + window)
-        used = np.unique(schedule.graph_index(ks))
-        if not has_spanning_tree(union_adjacency(schedule.graphs[g].A for g in used)):
+        used = frozenset(np.unique(schedule.graph_index(ks)).tolist())
+        ok = unions.get(used)
+        if ok is None:
+            ok = unions[used] = has_spanning_tree(union_adjacency(schedule.graphs[g].A for g in sorted(used)))
+        if not ok:
             return False, k0
     if not schedule.repeat and not has_spanning_tree(schedule.graphs[schedule.segments[-1][0]].A):
         return False, schedule.period
@@ -201,12 +208,13 @@ def min_spanning_window(schedule: Schedule) -> int | None:
     or a non-repeating schedule ends on a graph without one).
     """
     limit = schedule.period + (0 if schedule.repeat else 1)
-    if not windows_have_spanning_tree(schedule, limit)[0]:
+    unions: dict[frozenset, bool] = {}
+    if not windows_have_spanning_tree(schedule, limit, unions)[0]:
         return None
     lo, hi = 1, limit
     while lo < hi:  # the property is monotone in the window length
         mid = (lo + hi) // 2
-        if windows_have_spanning_tree(schedule, mid)[0]:
+        if windows_have_spanning_tree(schedule, mid, unions)[0]:
             hi = mid
         else:
             lo = mid + 1

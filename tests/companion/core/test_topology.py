@@ -348,3 +348,17 @@ def test_non_repeating_schedule_ending_on_a_spanning_graph_gets_a_window():
 def test_window_must_be_positive():
     with pytest.raises(ValueError):
         windows_have_spanning_tree(paper_schedule(), 0)
+
+
+def test_min_spanning_window_checks_each_set_of_graphs_once(monkeypatch):
+    """A period has many windows but a schedule few distinct graph sets: each union is checked once."""
+    import companion.core.topology as T
+
+    rng = np.random.default_rng(3)
+    graphs = (T.random_sparse_graph(32, 2, rng, "A"), T.random_sparse_graph(32, 2, rng, "B"))
+    sched = T.Schedule(graphs, ((0, 50), (1, 50)))
+    calls = []
+    real = T.has_spanning_tree
+    monkeypatch.setattr(T, "has_spanning_tree", lambda A: calls.append(1) or real(A))
+    assert T.min_spanning_window(sched) == 1  # each graph has a ring: every window is spanned
+    assert len(calls) <= 3  # {A}, {B}, {A, B}
