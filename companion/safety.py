@@ -92,10 +92,16 @@ class Limits:
         return cls(limits.max_velocity, limits.max_vertical_velocity, limits.max_acceleration)
 
 
+def _norms(vec: np.ndarray) -> float:
+    """The larger of numpy's and math.hypot's norm: they can differ in the last bit, and the limit must hold
+    however a reader measures it."""
+    return max(float(np.linalg.norm(vec)), math.hypot(*(float(x) for x in vec)))
+
+
 def _shrink_to(vec: np.ndarray, limit: float) -> np.ndarray:
     """Scale ``vec`` so that its norm is <= ``limit`` exactly (no rounding overshoot)."""
-    vec = vec * (limit / float(np.linalg.norm(vec)))
-    while float(np.linalg.norm(vec)) > limit:
+    vec = vec * (limit / _norms(vec))
+    while _norms(vec) > limit:
         vec = vec * (1.0 - 2.0**-52)
     return vec
 

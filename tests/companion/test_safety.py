@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from companion.config import SafetyConfig
@@ -103,6 +103,7 @@ _f = st.floats(-1e6, 1e6, allow_nan=False)
 
 @settings(max_examples=300, deadline=None)
 @given(v=st.lists(_f, min_size=3, max_size=3), a=st.lists(_f, min_size=3, max_size=3))
+@example(v=[790999.108382493, 55639.125, 0.0], a=[0.0, 0.0, 0.0])  # numpy's norm said 3.5, math.hypot 3.5 + 1 ulp
 def test_clamped_setpoints_always_respect_the_limits(v, a):
     v2, a2, clamped = clamp_setpoint(v, a, LIM)
     assert math.hypot(v2[0], v2[1]) <= LIM.max_velocity
