@@ -173,7 +173,8 @@ class SwarmView:
         if msg is not None and 1 <= msg.sender <= self.cfg.n:
             self.health[msg.sender] = (msg, recv)
 
-    def on_cmd(self, key, payload, recv):
+    def on_cmd(self, key, payload, recv) -> wire.Cmd | None:
+        """Learn a START's epoch and slots; returns the decoded command (None: not one)."""
         msg, _ = wire.safe_decode(wire.Kind.CMD, security.strip_signature(payload), now=recv)
         if msg is not None and msg.command == wire.Command.START and msg.epoch is not None:
             self.k0 = math.floor(msg.epoch / self.cfg.T + 1e-9)
@@ -184,6 +185,7 @@ class SwarmView:
                                                    self.cfg.formation.entry)
             except ValueError:  # the daemons reject such a START too
                 self.formation = self.sc.formation
+        return msg
 
     def formation_error(self) -> float | None:
         """Df over the agents' newest states (each at its own sample), when the start is known."""

@@ -84,7 +84,7 @@ from collections import OrderedDict, deque
 
 import numpy as np
 
-from . import frames, keys, security, wire
+from . import frames, keys, wire
 from .config import ConfigError, SwarmConfig, load_config
 from .core.formation import sample
 from .ctl import FAILSAFE_MODES, MODE_LABELS, SwarmView
@@ -193,15 +193,13 @@ class LiveModel:
                 self._log("warning", self._who(agent), f"no STATE for {STALE_AFTER:g} s", now)
 
     def on_cmd(self, key, payload, recv) -> None:
-        msg, _ = wire.safe_decode(wire.Kind.CMD, security.strip_signature(payload), now=recv)
+        before = (self.view.k0, tuple(self.view.sigma), id(self.view.formation))
+        msg = self.view.on_cmd(key, payload, recv)
         if msg is not None:
-            cmd = wire.Command(msg.command).name
             target = "every agent" if not msg.target else f"agent {msg.target}"
             extra = f" at epoch {msg.epoch:.3f}" if msg.command == wire.Command.START and msg.epoch is not None else ""
             self._log("info", "ground" if msg.sender == 0 else f"sender {msg.sender}",
-                      f"{cmd} to {target}{extra}", recv)
-        before = (self.view.k0, tuple(self.view.sigma), id(self.view.formation))
-        self.view.on_cmd(key, payload, recv)
+                      f"{wire.Command(msg.command).name} to {target}{extra}", recv)
         if (self.view.k0, tuple(self.view.sigma), id(self.view.formation)) != before:
             self._h.clear()
             log.info("START heard: formation epoch sample k0 = %s, slots %s", self.view.k0,

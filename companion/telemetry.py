@@ -98,10 +98,9 @@ class Telemetry:
         except (wire.WireError, ValueError) as exc:
             self.on_error("state_not_sent", str(exc))
 
-    def health(self, mode, flags: wire.HealthFlag, stats: LoopStats, clock_offset: float, edges,
-               summary: dict | None = None) -> None:
-        """``summary``: ``stats.summary()`` if the caller has it already."""
-        s = stats.summary() if summary is None else summary
+    def health(self, mode, flags: wire.HealthFlag, stats: LoopStats, clock_offset: float, edges) -> dict:
+        """Publish HEALTH; returns ``stats.summary()`` (the daemon records it too)."""
+        s = stats.summary()
         try:
             msg = wire.Health(sender=self.id, seq=self.seq.next(wire.Kind.HEALTH), send_time=self.now(), mode=mode,
                               flags=flags, missed_deadlines=min(stats.missed, 2 ** 32 - 1),
@@ -112,6 +111,7 @@ class Telemetry:
         except (wire.WireError, ValueError) as exc:
             self.on_error("health_not_sent", str(exc))
         self.missed_reported = stats.missed
+        return s
 
     def flags(self, sm_flags: wire.HealthFlag, *, mocap_ok: bool, neighbour_lost: bool, stats: LoopStats,
               clock_bad: bool) -> wire.HealthFlag:
