@@ -360,8 +360,8 @@ async def sitl_mission(swarm: SitlSwarm, truth: Truth, duration: float, *, hover
         while time.time() < epoch + duration:
             swarm.check_alive()
             await asyncio.sleep(1.0)
-        await swarm.command(wire.Command.LAND)
         tl["t_land"] = time.time()
+        await swarm.command(wire.Command.LAND)
         await swarm.wait_for(in_mode(F.LANDED, F.IDLE), timeout)
         tl["t_landed"] = time.time()
     finally:
@@ -479,7 +479,8 @@ def run(cfg: SwarmConfig, out: Path, duration: float, *, px4: str | None = None,
     facts = {a.id: daemon_log_facts(out / f"agent{a.id}.log") for a in cfg.agents}
     summary["transitions"] = {j: f["transitions"] for j, f in facts.items()}
     summary["timing"] = {j: (f["exit"] or {}) for j, f in facts.items()}
-    summary["failsafes"] = failsafes_of(summary["transitions"])
+    summary["failsafes"] = failsafes_of(summary["transitions"], times={j: f["times"] for j, f in facts.items()},
+                                        land_at=tl.get("t_land"))
     summary["ok"] = summary["ok"] and not summary["failsafes"] and all(
         c == 0 for c in summary.get("exit_codes", {}).values())
     write_truth_csv(truth, out / "truth.csv")

@@ -29,6 +29,7 @@ import socket
 import subprocess
 import sys
 import time
+from datetime import UTC, datetime
 from pathlib import Path
 
 import yaml
@@ -338,18 +339,30 @@ async def mission(swarm: Swarm, duration: float, *, lead: float = 2.0, timeout: 
     t0 = time.time()
     epoch = await to_formation(swarm, lead=lead, timeout=timeout)
     await asyncio.sleep(max(0.0, epoch + duration - time.time()))
+    land_at = time.time()
     await swarm.command(wire.Command.LAND)
     await swarm.wait_for(in_mode(F.LANDED, F.IDLE), timeout)
-    return {"epoch": epoch, "k0": int(epoch / swarm.cfg.T + 1e-9), "elapsed": time.time() - t0}
+    return {"epoch": epoch, "k0": int(epoch / swarm.cfg.T + 1e-9), "land_at": land_at,
+            "elapsed": time.time() - t0}
 
 
 _EXIT = re.compile(r"exit: (\{.*\})\s*$")
 _TRANSITION = re.compile(r"transition: (\S+ -> \S+: .*)$")
+_STAMP = re.compile(r"^(\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d+)Z ")
+
+
+def _stamp(line: str) -> float | None:
+    """The UTC time (s since the epoch) of a plain log line, None when it has none (journal format)."""
+    m = _STAMP.match(line)
+    if m is None:
+        return None
+    return datetime.fromisoformat(m.group(1)).replace(tzinfo=UTC).timestamp()
 
 
 def daemon_log_facts(path: Path) -> dict:
-    """The exit summary (timing) and the transitions a daemon logged."""
-    facts: dict = {"transitions": [], "exit": None}
+    """The exit summary (timing), the transitions a daemon logged and when (``times``, None where the
+    line had no time stamp)."""
+    facts: dict = {"transitions": [], "times": [], "exit": None}
     try:
         text = path.read_text(errors="replace")
     except OSError:
@@ -358,6 +371,7 @@ def daemon_log_facts(path: Path) -> dict:
         m = _TRANSITION.search(line)
         if m:
             facts["transitions"].append(m.group(1)[:300])
+            facts["times"].append(_stamp(line))
         m = _EXIT.search(line)
         if m:
             try:
@@ -367,14 +381,27 @@ def daemon_log_facts(path: Path) -> dict:
     return facts
 
 
-def failsafes_of(transitions: dict) -> dict:
+def failsafes_of(transitions: dict, *, times: dict | None = None, land_at: float | None = None) -> dict:
     """Per agent, the logged transitions into or out of a failsafe (HOLD, FAILSAFE_LAND, STANDDOWN), and out
     of the formation into a hover (PeerHold: another agent's failure stopped this one); only agents that had
-    one."""
-    def failsafe(t: str) -> bool:
+    one.
+
+    With ``times`` (per agent, as ``daemon_log_facts`` gives them) and ``land_at`` (when the operator's LAND
+    was sent), a formation-to-hover from that time on is the end of the mission, not a failsafe: a peer
+    that heard LAND first is LANDING, and its STATE can reach an agent before the LAND command does. Real
+    failsafes after the land still count."""
+    def peer_hold_after_land(t: str, at: float | None) -> bool:
+        return (land_at is not None and at is not None and at >= land_at
+                and "FORMATION -> HOVER" in t and "PeerHold" in t)
+
+    def failsafe(t: str, at: float | None) -> bool:
+        if peer_hold_after_land(t, at):
+            return False
         return (any(f"{p} ->" in t or f"-> {p}" in t for p in ("HOLD", "FAILSAFE_LAND", "STANDDOWN"))
                 or "FORMATION -> HOVER" in t)
-    out = {j: [t for t in tr if failsafe(t)] for j, tr in transitions.items()}
+    times = times or {}
+    out = {j: [t for t, at in zip(tr, times.get(j) or [None] * len(tr), strict=True) if failsafe(t, at)]
+           for j, tr in transitions.items()}
     return {j: f for j, f in out.items() if f}
 
 
@@ -389,8 +416,9 @@ def run(cfg: SwarmConfig, out: Path, duration: float, figures: bool = True, tls:
     finally:
         swarm.close()
     info["exit_codes"] = codes
-    info["failsafes"] = failsafes_of({a.id: daemon_log_facts(out / f"agent{a.id}.log")["transitions"]
-                                      for a in cfg.agents})
+    facts = {a.id: daemon_log_facts(out / f"agent{a.id}.log") for a in cfg.agents}
+    info["failsafes"] = failsafes_of({j: f["transitions"] for j, f in facts.items()},
+                                     times={j: f["times"] for j, f in facts.items()}, land_at=info.get("land_at"))
     if figures and swarm.records():
         from companion.plot import plot_records
 

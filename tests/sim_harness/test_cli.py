@@ -70,6 +70,24 @@ def test_swarm_failsafes_are_read_from_the_daemon_logs(tmp_path):
     assert failsafes_of(facts) == {2: ["FORMATION -> HOLD: SeparationViolation in FORMATION"]}
 
 
+def test_a_peer_hold_after_the_land_command_is_the_end_of_the_mission_not_a_failsafe(tmp_path):
+    from datetime import UTC, datetime
+
+    from sim_harness.swarm import daemon_log_facts, failsafes_of
+
+    log = tmp_path / "agent3.log"
+    log.write_text(
+        "2026-12-21T02:00:00.000Z INFO companion[3]: transition: FORMATION -> HOVER: PeerHold in FORMATION\n"
+        "2026-12-21T02:00:10.050Z INFO companion[3]: transition: FORMATION -> HOVER: PeerHold in FORMATION\n"
+        "2026-12-21T02:00:10.200Z INFO companion[3]: transition: HOVER -> LANDING: CmdLand in HOVER\n"
+        "2026-12-21T02:00:12.000Z INFO companion[3]: transition: LANDING -> HOLD: GeofenceBreach in LANDING\n")
+    f = daemon_log_facts(log)
+    land_at = datetime(2026, 12, 21, 2, 0, 10, tzinfo=UTC).timestamp()
+    got = failsafes_of({3: f["transitions"]}, times={3: f["times"]}, land_at=land_at)
+    # the hold before the land counts, the one after it does not, a real failsafe after it does
+    assert got == {3: ["FORMATION -> HOVER: PeerHold in FORMATION", "LANDING -> HOLD: GeofenceBreach in LANDING"]}
+
+
 def test_sigterm_to_the_swarm_harness_stops_every_process_it_started(tmp_path):
     import os
     import signal
