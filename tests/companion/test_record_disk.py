@@ -10,7 +10,6 @@ and in any case a file-size limit (RLIMIT_FSIZE: writes past it fail with EFBIG)
 
 from __future__ import annotations
 
-import asyncio
 import errno
 import json
 import logging

@@ -90,7 +90,7 @@ def run_closed_loop(adj_at, tau, tau_max, gains, T, eps_past, steps, h=None):
     for k in range(steps):
         A = adj_at(k)
         hk, ha = h_at(k)
-        ei, ej, a, delayed = [], [], [], []
+        ei, a, delayed = [], [], []
         for i in range(n):
             for j in range(n):
                 if A[i, j] > 0 and tau[i, j] <= tau_max:
@@ -438,7 +438,7 @@ def test_the_anchor_is_critical_damping_of_the_own_loop_and_backs_off_when_unsta
 
 def test_a_common_offset_stays_with_k11_zero_and_decays_with_the_anchor():
     """The drift itself: every agent displaced alike, protocol (5) on the paper's schedule."""
-    from companion.core.protocol import EdgeSet, ErrorHistory, protocol_input
+    from companion.core.protocol import ErrorHistory, protocol_input
 
     schedule, tau, tau_max, T = _paper_parts()
     n = schedule.n
