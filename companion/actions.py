@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import sys
 import threading
 import time
+import traceback
 
 from . import statemachine as S
 from .safety import Watchdog as StallTimer
@@ -97,11 +99,25 @@ class Watchdog(threading.Thread):
         self.timer = StallTimer(timeout, start=clock())
         self.armed = False  # only while the daemon streams setpoints
         self.fired = 0
+        self.stalls = 0  # stalls (a stall re-sends every timeout but counts once)
+        self._loop_thread: int | None = None
+        self._stalled = False
         self._stop = threading.Event()
 
     def kick(self, streaming: bool) -> None:
         self.timer.kick(self.clock())
         self.armed = streaming
+        self._loop_thread = threading.get_ident()  # the loop's thread kicks
+        self._stalled = False
+
+    def where(self) -> str:
+        """The loop thread's innermost frames, innermost first ('' when unknown): what it was doing when
+        the watchdog woke. A stall with no CPU (an overloaded machine) shows wherever the thread resumed."""
+        frame = sys._current_frames().get(self._loop_thread) if self._loop_thread is not None else None
+        if frame is None:
+            return ""
+        stack = traceback.extract_stack(frame)[-5:]
+        return " <- ".join(f"{f.name} ({f.filename.rsplit('/', 2)[-1]}:{f.lineno})" for f in reversed(stack))
 
     def run(self) -> None:
         while not self._stop.wait(self.timeout / 2):
@@ -112,8 +128,11 @@ class Watchdog(threading.Thread):
                     self.vehicle.safe_setpoint_threadsafe()
                 except Exception:  # pragma: no cover - last line of defence
                     log.exception("watchdog could not send the safe setpoint")
-                if self.fired == 0:
-                    log.error("control loop stalled for %.0f ms: zero-velocity setpoint sent", stalled * 1e3)
+                if not self._stalled:
+                    self._stalled = True
+                    self.stalls += 1
+                    log.error("control loop stalled for %.0f ms: zero-velocity setpoint sent (loop in: %s)",
+                              stalled * 1e3, self.where() or "unknown")
                 self.fired += 1
                 self.timer.kick(now)  # re-send every timeout while stalled
 

@@ -101,3 +101,35 @@ def test_a_refused_offboard_becomes_offboard_refused_after_the_retries():
     posted, recorded = asyncio.run(go())
     assert [type(e) for e in posted] == [S.OffboardRefused]
     assert recorded[0][0] == "vehicle_refused" and "after 2 attempts" in recorded[0][1]
+
+
+def test_the_watchdog_names_where_the_stalled_loop_was_and_counts_a_stall_once(caplog):
+    import threading
+    import time
+
+    from companion.actions import Watchdog
+
+    class Vehicle:
+        safe = 0
+
+        def safe_setpoint_threadsafe(self):
+            Vehicle.safe += 1
+
+    wd = Watchdog(Vehicle(), timeout=0.05)
+    wd.start()
+
+    def a_loop_busy_in_here():
+        wd.kick(streaming=True)
+        time.sleep(0.4)  # the loop thread stuck, for eight watchdog timeouts
+
+    try:
+        with caplog.at_level("ERROR", logger="companion"):
+            t = threading.Thread(target=a_loop_busy_in_here)
+            t.start()
+            t.join()
+    finally:
+        wd.stop()
+    assert Vehicle.safe >= 2  # re-sent while it lasted
+    assert wd.stalls == 1
+    stalls = [r.getMessage() for r in caplog.records if "stalled" in r.getMessage()]
+    assert len(stalls) == 1 and "a_loop_busy_in_here" in stalls[0], stalls
