@@ -132,6 +132,10 @@ class FormationController:
         """Every agent j with a_ij > 0 in any graph of the schedule: whom this agent ever listens to."""
         return sorted({int(j) + 1 for g in self.sc.schedule.graphs for j in np.nonzero(g.A[self.i])[0]})
 
+    def schedule_out_neighbours(self) -> list[int]:
+        """Every agent j with a_ji > 0 in any graph of the schedule: who ever listens to this agent."""
+        return sorted({int(j) + 1 for g in self.sc.schedule.graphs for j in np.nonzero(g.A[:, self.i])[0]})
+
     def in_neighbours(self, kappa: int) -> dict[int, float]:
         """{j: a_ij} of G(kappa) (a fresh dict; worked out once per graph of the schedule)."""
         A = self.sc.schedule.adjacency_at(max(kappa, 0))

@@ -20,6 +20,7 @@ import json
 import logging
 import math
 import signal
+import time
 
 import numpy as np
 
@@ -72,7 +73,7 @@ async def open_drivers(d) -> None:
     d.clocks.sync = ClockSync(d.transport, d.prefix, d.id, clock=d.now, warn_offset=cfg.safety.clock_offset_warn,
                               max_round_trip=cfg.safety.clock_max_round_trip)
     d.clocks.sync.serve()
-    d.spawn(d.clocks.sync.run([a.id for a in cfg.agents if a.id != d.id], period=2.0))
+    d.spawn(d.clocks.sync.run(clock_peers(cfg, d.id, d.ctrl), period=2.0))
     d.spawn(d.time_quality.run())  # chrony's (or the kernel's) view of this clock (docs/deploy.md)
     sim_faults.attach(d.transport, d.prefix, d.id, d.vehicle, d.mocap, d.event)
     d.watchdog = Watchdog(d.vehicle, cfg.safety.watchdog_timeout)
@@ -123,6 +124,7 @@ async def run(d) -> int:
         return 2 if isinstance(exc, security.SecurityError) else 1
     gc.collect()
     gc.freeze()  # start-up objects (modules, config, numpy) leave the collector's scans: shorter pauses
+    pauses = GcPauses().install()
     d.loop.ready(f"agent {d.id} ticking at {1 / d.T:g} Hz")
     d.stats.started = d.now()
     try:
@@ -133,7 +135,55 @@ async def run(d) -> int:
         if d.notifier is not None:
             d.notifier.stopping("landing done, closing")
         await close_drivers(d)
+        pauses.remove()
     elapsed = d.now() - d.stats.started
     log.info("exit: %s", json.dumps({**d.stats.summary(), "state_decodes": d.input.decoded,
-                                     "state_decodes_per_s": d.input.decoded / elapsed if elapsed > 0 else 0.0}))
+                                     "state_decodes_per_s": d.input.decoded / elapsed if elapsed > 0 else 0.0,
+                                     "loop_stalls": d.watchdog.stalls if d.watchdog is not None else 0,
+                                     "gc": pauses.summary()}))
     return 0
+
+
+CLOCK_PEERS_MIN = 3  # a clock vote (own skew: more than half the peers see it) needs a few voices
+
+
+def clock_peers(cfg, agent_id: int, ctrl) -> list[int]:
+    """The peers whose clocks this agent measures. Every other agent with ``transport.subscribe: all``;
+    with ``neighbours``, the schedule's in- and out-neighbours (whose STATEs it uses, who use its), made
+    up to CLOCK_PEERS_MIN by the lowest other ids: at N = 32 polling all 31 peers every 2 s was half of
+    the swarm's time-sync traffic for nothing the agent used."""
+    others = [a.id for a in cfg.agents if a.id != agent_id]
+    if cfg.transport.subscribe == "all":
+        return others
+    near = set(ctrl.schedule_in_neighbours()) | set(ctrl.schedule_out_neighbours())
+    for j in others:
+        if len(near) >= min(CLOCK_PEERS_MIN, len(others)):
+            break
+        near.add(j)
+    return sorted(near)
+
+
+class GcPauses:
+    """The garbage collector's runs and their longest pause (for the exit line): whether gc is what
+    stalls a loop."""
+
+    def __init__(self, clock=time.perf_counter) -> None:
+        self.clock, self.runs, self.max_s, self.total_s, self._t0 = clock, 0, 0.0, 0.0, None
+
+    def __call__(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._t0 = self.clock()
+        elif self._t0 is not None:
+            dt = self.clock() - self._t0
+            self.runs, self.total_s, self.max_s, self._t0 = self.runs + 1, self.total_s + dt, max(self.max_s, dt), None
+
+    def install(self) -> GcPauses:
+        gc.callbacks.append(self)
+        return self
+
+    def remove(self) -> None:
+        if self in gc.callbacks:
+            gc.callbacks.remove(self)
+
+    def summary(self) -> dict:
+        return {"runs": self.runs, "max_ms": self.max_s * 1e3, "total_ms": self.total_s * 1e3}

@@ -247,13 +247,30 @@ class ClockSync:
         return out
 
     async def run(self, peers: Iterable[int], period: float = 2.0) -> None:
-        """Poll every peer each ``period`` seconds until cancelled."""
+        """Poll every peer once each ``period`` seconds until cancelled, the polls spread evenly over the
+        period (one every ``period / len(peers)`` s) rather than in one burst: a burst of 31 queries at
+        N = 32 loaded the router and the daemon's loop at once."""
         peers = [p for p in peers if p != self.agent_id]
-        while True:
-            started = time.monotonic()
-            results = await asyncio.gather(*(self.poll(p) for p in peers), return_exceptions=True)
-            for p, r in zip(peers, results):
-                if isinstance(r, Exception):
-                    self.stats["errors"] += 1
-                    self.log.warning("time poll of agent %s failed: %r", p, r)
-            await asyncio.sleep(max(0.0, period - (time.monotonic() - started)))
+        if not peers:
+            return
+        gap = period / len(peers)
+        pending: set[asyncio.Task] = set()
+
+        def done(p: int, task: asyncio.Task) -> None:
+            pending.discard(task)
+            if not task.cancelled() and task.exception() is not None:
+                self.stats["errors"] += 1
+                self.log.warning("time poll of agent %s failed: %r", p, task.exception())
+
+        due = time.monotonic()
+        try:
+            while True:
+                for p in peers:
+                    task = asyncio.ensure_future(self.poll(p))
+                    pending.add(task)
+                    task.add_done_callback(lambda t, p=p: done(p, t))
+                    due = max(due + gap, time.monotonic())  # late: go on from now, never a burst to catch up
+                    await asyncio.sleep(max(0.0, due - time.monotonic()))
+        finally:
+            for task in list(pending):
+                task.cancel()

@@ -486,7 +486,10 @@ class ZenohTransport(Transport):
                 pass
 
         try:
-            session.get(key_expr, zenoh.handlers.Callback(on_reply, on_done), payload=bytes(payload),
+            # indirect=False: the replies are handled on zenoh's own thread (on_reply only appends). The
+            # default starts a Python thread per query, and Thread.start() waits in the event loop for it
+            # to run: at N = 32 on two cores the time-sync queries so stalled loops 200-300 ms.
+            session.get(key_expr, _callback(on_reply, on_done), payload=bytes(payload),
                         timeout=float(timeout), target=zenoh.QueryTarget.ALL,
                         consolidation=zenoh.ConsolidationMode.NONE,
                         congestion_control=zenoh.CongestionControl.DROP, express=True)
@@ -500,6 +503,14 @@ class ZenohTransport(Transport):
             pass
         with rlock:
             return list(replies)
+
+
+def _callback(on_item, on_done):
+    """A zenoh callback handler run on zenoh's thread (``indirect=False``), where this zenoh has it."""
+    try:
+        return zenoh.handlers.Callback(on_item, on_done, indirect=False)
+    except TypeError:  # a zenoh without the (unstable) argument: its default, one thread per handler
+        return zenoh.handlers.Callback(on_item, on_done)
 
 
 def _close_orphan(fut: asyncio.Future) -> None:

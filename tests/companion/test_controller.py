@@ -137,3 +137,14 @@ def test_in_neighbours_is_a_fresh_dict_of_the_graph_at_kappa():
     assert a == {int(j) + 1: float(A[0, j]) for j in np.nonzero(A[0])[0]}
     a[99] = 1.0  # the caller's to change
     assert 99 not in c.in_neighbours(0)
+
+
+def test_the_schedules_out_neighbours_are_the_agents_that_listen_to_this_one():
+    cfg = make_config()
+    A = sum(g.A for g in build(cfg).schedule.graphs)
+    for i in range(cfg.n):
+        c = controller(cfg, i + 1)
+        assert c.schedule_out_neighbours() == [int(j) + 1 for j in np.nonzero(A[:, i])[0]]
+        assert c.schedule_in_neighbours() == [int(j) + 1 for j in np.nonzero(A[i])[0]]
+    assert any(controller(cfg, i + 1).schedule_out_neighbours() != controller(cfg, i + 1).schedule_in_neighbours()
+               for i in range(cfg.n))  # a directed schedule: the two differ somewhere

@@ -252,6 +252,34 @@ def test_run_polls_every_peer_until_cancelled():
     run(main())
 
 
+def test_run_spreads_the_polls_over_the_period_instead_of_a_burst():
+    async def main():
+        bus = MemoryBus()
+        ts = [bus.transport(str(i)) for i in range(1, 6)]
+        for t in ts:
+            await t.start()
+        for i, t in enumerate(ts, 1):
+            ClockSync().serve(t, P, i)
+        client = ClockSync(ts[0], P, 1)
+        asked: list[float] = []
+        real = client.poll
+
+        async def poll(p):
+            asked.append(time.monotonic())
+            return await real(p)
+
+        client.poll = poll
+        task = asyncio.create_task(client.run([1, 2, 3, 4, 5], period=0.4))
+        await asyncio.sleep(0.35)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert len(asked) == 4  # four peers, one every 0.1 s: all four in the period, not at once
+        assert min(b - a for a, b in zip(asked, asked[1:])) > 0.05
+
+    run(main())
+
+
 def test_poll_without_transport_is_a_programming_error():
     with pytest.raises(RuntimeError, match="transport"):
         run(ClockSync().poll(1))

@@ -469,6 +469,26 @@ def test_router_refuses_a_taken_port():
 # ------------------------------------------------------------------ query
 
 
+def test_a_query_starts_no_thread_in_the_callers_loop(monkeypatch):
+    import threading
+
+    async def main():
+        async with two_transports() as (a, b):
+            a.declare_queryable(keys.time(PREFIX, 1), lambda k, p: b"one")
+            deadline = time.monotonic() + 5
+            while not await b.query(keys.time(PREFIX, 1), b"x", timeout=0.5) and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            started = []
+            real = threading.Thread.start
+            monkeypatch.setattr(threading.Thread, "start", lambda self: (started.append(self.name), real(self))[1])
+            replies = [await b.query(keys.time(PREFIX, 1), b"x", timeout=0.5) for _ in range(5)]
+            monkeypatch.undo()
+            assert replies == [[(keys.time(PREFIX, 1), b"one")]] * 5
+            assert started == []  # zenoh's default callback starts one per query, and the loop waits for it
+
+    run(main())
+
+
 def test_query_queryable_round_trip():
     async def main():
         async with two_transports() as (a, b):
