@@ -231,8 +231,7 @@ class Daemon:
         if ctrl.k0 is not None and self.sm.phase == S.Phase.FORMATION:
             active = {e.j for e in self.neighbours.edges(k, ctrl.in_neighbours(k - ctrl.k0), self.now()) if e.used}
         edges = list(self.neighbours.stats(k, active))
-        s = self.telemetry.health(self.sm.phase.flight_mode, self.flags(), self.stats, self.clocks.worst(), edges,
-                                  state_decodes=self.input.decoded)
+        s = self.telemetry.health(self.sm.phase.flight_mode, self.flags(), self.stats, self.clocks.worst(), edges)
         if self.recorder is not None:
             self.recorder.health({**s, "drops": self.drops.as_dict(), "phase": self.sm.phase.name,
                                   "state_decodes": self.input.decoded,

@@ -98,17 +98,15 @@ class Telemetry:
         except (wire.WireError, ValueError) as exc:
             self.on_error("state_not_sent", str(exc))
 
-    def health(self, mode, flags: wire.HealthFlag, stats: LoopStats, clock_offset: float, edges,
-               state_decodes: int = 0) -> dict:
-        """Publish HEALTH (``state_decodes``: neighbour STATEs decoded so far); returns ``stats.summary()``
-        (the daemon records it too)."""
+    def health(self, mode, flags: wire.HealthFlag, stats: LoopStats, clock_offset: float, edges) -> dict:
+        """Publish HEALTH; returns ``stats.summary()`` (the daemon records it too)."""
         s = stats.summary()
         try:
             msg = wire.Health(sender=self.id, seq=self.seq.next(wire.Kind.HEALTH), send_time=self.now(), mode=mode,
                               flags=flags, missed_deadlines=min(stats.missed, 2 ** 32 - 1),
                               jitter_p99_ms=float(np.nan_to_num(s["jitter_ms"]["p99"])),
                               loop_rate_hz=float(stats.rate(self.now())), clock_offset_s=clock_offset,
-                              state_decodes=state_decodes % 2 ** 32, edges=tuple(edges)[:255])
+                              edges=tuple(edges)[:255])
             self.transport.publish(keys.health(self.prefix, self.id), msg.encode())
         except (wire.WireError, ValueError) as exc:
             self.on_error("health_not_sent", str(exc))

@@ -111,7 +111,7 @@ _log = logging.getLogger(__name__)
 # --------------------------------------------------------------------------
 
 MAGIC: Final = b"CP"
-VERSION: Final = 2  # 2: HEALTH.state_decodes (docs/wire_format.md, Versioning)
+VERSION: Final = 1
 
 CMD_PAYLOAD_MAX: Final = 1024
 HEALTH_MAX_EDGES: Final = 255
@@ -1143,12 +1143,10 @@ HEALTH_LAYOUT: Final = Layout("HEALTH", (
     # Any finite float32: a wildly wrong clock is exactly what HEALTH must report.
     Field("clock_offset_s", "f", Range(-_F32_MAX, _F32_MAX, note="any finite value"),
           "s, estimate of (swarm clock − local clock)"),
-    Field("state_decodes", "I", UINT, "neighbour STATE messages decoded since start (cumulative; its rate is the "
-          "in-degree in use times 20 Hz with `transport.subscribe: neighbours`)"),
     Field("edge_count", "B", Length(HEALTH_MAX_EDGES, "edge count"), "`c`, number of entries that follow"),
 ), tail=Tail("edges", "", EDGE_LAYOUT.size, HEALTH_MAX_EDGES, f"{EDGE_LAYOUT.size}·c",
              f"{EDGE_LAYOUT.size} × edge count", "`c` edge entries (below)"))
-HEALTH_BODY: Final = HEALTH_LAYOUT.struct  # 24 bytes, then the edges
+HEALTH_BODY: Final = HEALTH_LAYOUT.struct  # 20 bytes, then the edges
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -1170,7 +1168,6 @@ class Health(_Base):
     jitter_p99_ms: float = 0.0
     loop_rate_hz: float = 0.0
     clock_offset_s: float = 0.0
-    state_decodes: int = 0
     edges: tuple[EdgeStats, ...] = field(default=())
 
     def __post_init__(self) -> None:

@@ -765,27 +765,6 @@ def test_subscribing_to_the_neighbours_only_decodes_only_the_schedules_in_neighb
     run(go())
 
 
-def test_health_counts_the_state_decodes_at_the_in_degree_times_the_tick_rate():
-    async def go():
-        cfg = make_config()
-        cfg = cfg.model_copy(update={"transport": cfg.transport.model_copy(update={"subscribe": "neighbours"})})
-        async with Fleet(cfg) as f:
-            healths: dict[int, list] = {i: [] for i in f.ids}
-            for i in f.ids:
-                f.ground.subscribe(keys.health(f.prefix, i),
-                                   lambda k, p, t, i=i: healths[i].append(wire.decode(wire.Kind.HEALTH, p)))
-            await f.formation()
-            n0 = {i: len(h) for i, h in healths.items()}
-            await f.until(lambda: all(len(h) >= n0[i] + 3 for i, h in healths.items()), 10, "three more HEALTHs")
-            for i, d in f.daemons.items():
-                a, b = healths[i][n0[i]], healths[i][-1]
-                rate = (b.state_decodes - a.state_decodes) / (b.send_time - a.send_time)
-                in_degree = len(d.ctrl.schedule_in_neighbours())
-                assert rate == pytest.approx(in_degree / cfg.T, rel=0.25), (i, rate, in_degree)
-                assert b.state_decodes <= d.input.decoded
-    run(go())
-
-
 def test_subscribing_to_everyone_hears_every_agent():
     async def go():
         async with Fleet(make_config()) as f:

@@ -71,13 +71,10 @@ def make_edge(**kw) -> EdgeStats:
     return EdgeStats(**base)
 
 
-HEALTH_EDGES_AT = wire.HEADER.size + wire.HEALTH_BODY.size  # the first edge entry
-
-
 def make_health(**kw) -> Health:
     base = dict(sender=7, seq=100, send_time=NOW, mode=FlightMode.HOLD, flags=HealthFlag.NONE,
                 missed_deadlines=4, jitter_p99_ms=0.75, loop_rate_hz=50.0, clock_offset_s=-0.0015,
-                state_decodes=123456, edges=(make_edge(), make_edge(neighbour=9, active=False, loss=1.0)))
+                edges=(make_edge(), make_edge(neighbour=9, active=False, loss=1.0)))
     base.update(kw)
     return Health(**base)
 
@@ -127,7 +124,7 @@ def test_layout_sizes_match_documentation():
     assert wire.STATE_BODY.size == 68
     assert wire.MOCAP_BODY.size == 65
     assert wire.CMD_BODY.size == 21
-    assert wire.HEALTH_BODY.size == 24
+    assert wire.HEALTH_BODY.size == 20
     assert wire.EDGE_ENTRY.size == 20
     assert wire.TIMESYNC_BODY.size == 26
 
@@ -149,7 +146,7 @@ def golden_messages() -> dict:
         "cmd_land": Cmd(sender=0, seq=11, send_time=NOW, command=Command.LAND),
         "health": Health(sender=7, seq=100, send_time=NOW, mode=FlightMode.HOLD, flags=HealthFlag.DEADLINE_MISSED,
                          missed_deadlines=4, jitter_p99_ms=0.75, loop_rate_hz=50.0, clock_offset_s=-0.0015,
-                         state_decodes=0x0A0B0C0D, edges=(EdgeStats(neighbour=3, mean_ms=12.5, p95_ms=20.25, max_ms=41.0, tau_samples=2,
+                         edges=(EdgeStats(neighbour=3, mean_ms=12.5, p95_ms=20.25, max_ms=41.0, tau_samples=2,
                                           loss=0.125, active=True),
                                 EdgeStats(neighbour=9, mean_ms=-0.5, p95_ms=1.0, max_ms=2.0, tau_samples=0,
                                           loss=1.0, active=False))),
@@ -160,44 +157,43 @@ def golden_messages() -> dict:
     }
 
 
-#: golden_messages() as encoded by wire.py before its layouts became field tables (the v1 bytes), moved to v2
-#: by hand: version byte 2, and HEALTH's u32 state_decodes inserted at offset 37.
+#: golden_messages() as encoded by wire.py before its layouts became field tables: the v1 bytes.
 GOLDEN_HEX = {
     "state": (
-        "43500201020106050403000000406e55da4115cd5b070000000052b8fe3f6e55da4103000000000000f83f00"
+        "43500101020106050403000000406e55da4115cd5b070000000052b8fe3f6e55da4103000000000000f83f00"
         "000000000002c000000000000008409a9999999999b93f9a9999999999c9bf333333333333d33f040101"
     ),
     "state_2d": (
-        "43500201030000000000000000406e55da410000000000000000000000406e55da4102000000000088c3c000"
+        "43500101030000000000000000406e55da410000000000000000000000406e55da4102000000000088c3c000"
         "0000000088c3400000000000000000000000000000594000000000000059c00000000000000000000000"
     ),
     "mocap": (
-        "43500202070003000000000000406e55da410214aeff3f6e55da41000000000000e03f000000000000f03f00"
+        "43500102070003000000000000406e55da410214aeff3f6e55da41000000000000e03f000000000000f03f00"
         "0000000000f43fcd3b7f669ea0e63f00000000000000000000000000000000cd3b7f669ea0e63f"
     ),
     "cmd_set_formation": (
-        "43500203000009000000000000406e55da41050400000040406e55da4100000000000004c022006e616d653a"
+        "43500103000009000000000000406e55da41050400000040406e55da4100000000000004c022006e616d653a"
         "207665650a73706163696e673a20312e35202023206772c3b6c39f6572"
     ),
     "cmd_start": (
-        "4350020300000a000000000000406e55da410200000000c0406e55da41000000000000000026006173736967"
+        "4350010300000a000000000000406e55da410200000000c0406e55da41000000000000000026006173736967"
         "6e3d322c313b66726f6d3d2d312e35302c2d322e30302f302e32352c2d322e3030"
     ),
     "cmd_land": (
-        "4350020300000b000000000000406e55da41030000000000000000f87f00000000000000000000"
+        "4350010300000b000000000000406e55da41030000000000000000f87f00000000000000000000"
     ),
     "health": (
-        "43500204070064000000000000406e55da41030400040000000000403f00004842a69bc4ba0d0c0b0a020300"
-        "000048410000a24100002442020000003e010900000000bf0000803f00000040000000803f00"
+        "43500104070064000000000000406e55da41030400040000000000403f00004842a69bc4ba02030000004841"
+        "0000a24100002442020000003e010900000000bf0000803f00000040000000803f00"
     ),
     "health_ground": (
-        "43500204000005000000000000406e55da41000000000000000000000000000000000000000000000000"
+        "43500104000005000000000000406e55da410000000000000000000000000000000000000000"
     ),
     "timesync_request": (
-        "43500205070001000000000000406e55da410000000000406e55da4100000000000000000000000000000000"
+        "43500105070001000000000000406e55da410000000000406e55da4100000000000000000000000000000000"
     ),
     "timesync_response": (
-        "43500206010002000000470300406e55da410700000000406e55da41a30100406e55da41470300406e55da41"
+        "43500106010002000000470300406e55da410700000000406e55da41a30100406e55da41470300406e55da41"
     ),
 }
 
@@ -209,10 +205,10 @@ def test_each_kind_encodes_to_its_golden_bytes(name):
     assert decode(ANY, golden) == msg
 
 
-def test_struct_formats_are_the_v2_ones():
+def test_struct_formats_are_the_v1_ones():
     formats = [s.format for s in (wire.HEADER, wire.STATE_BODY, wire.MOCAP_BODY, wire.CMD_BODY, wire.HEALTH_BODY,
                                   wire.EDGE_ENTRY, wire.TIMESYNC_BODY)]
-    assert formats == ["<2sBBHId", "<qdB3d3dBH", "<Bd3d4d", "<BHddH", "<BHIfffIB", "<HfffBfB", "<Hddd"]
+    assert formats == ["<2sBBHId", "<qdB3d3dBH", "<Bd3d4d", "<BHddH", "<BHIfffB", "<HfffBfB", "<Hddd"]
     assert wire.TIMESYNC_REQUEST_LAYOUT.struct.format == wire.TIMESYNC_RESPONSE_LAYOUT.struct.format
 
 
@@ -230,7 +226,7 @@ def test_each_message_class_has_the_attributes_of_its_field_table():
 def test_header_bytes_are_little_endian_at_documented_offsets():
     data = make_state(sender=0x0102, seq=0x03040506).encode()
     assert data[0:2] == b"CP"
-    assert data[2] == 2
+    assert data[2] == 1
     assert data[3] == Kind.STATE
     assert data[4:6] == b"\x02\x01"
     assert data[6:10] == b"\x06\x05\x04\x03"
@@ -296,10 +292,6 @@ def test_health_without_edges_round_trips():
     assert decode(Kind.HEALTH, msg.encode()) == msg
 
 
-def test_health_carries_the_state_decode_counter():
-    assert decode(Kind.HEALTH, make_health(state_decodes=2 ** 32 - 1).encode()).state_decodes == 2 ** 32 - 1
-
-
 def test_health_float32_fields_are_rounded_on_construction():
     msg = make_health(jitter_p99_ms=0.1)
     assert msg.jitter_p99_ms == struct.unpack("<f", struct.pack("<f", 0.1))[0]
@@ -338,12 +330,12 @@ def test_trailing_byte_is_rejected_as_size(name):
 
 def test_health_with_count_larger_than_entries_is_short():
     data = make_health().encode()
-    assert reason_of(patch(data, HEALTH_EDGES_AT - 1, "B", 3)) == "short"
+    assert reason_of(patch(data, 37, "B", 3)) == "short"
 
 
 def test_health_with_count_smaller_than_entries_is_size():
     data = make_health().encode()
-    assert reason_of(patch(data, HEALTH_EDGES_AT - 1, "B", 1)) == "size"
+    assert reason_of(patch(data, 37, "B", 1)) == "size"
 
 
 def test_cmd_payload_length_beyond_data_is_short():
@@ -357,8 +349,7 @@ def test_bad_magic_is_rejected():
 
 
 def test_wrong_version_is_rejected():
-    assert reason_of(patch(make_state().encode(), 2, "B", wire.VERSION + 1)) == "version"
-    assert reason_of(patch(make_state().encode(), 2, "B", wire.VERSION - 1)) == "version"
+    assert reason_of(patch(make_state().encode(), 2, "B", 2)) == "version"
 
 
 @pytest.mark.parametrize("kind", [0, 7, 255])
@@ -419,7 +410,7 @@ def test_health_nonfinite_tick_stat_is_rejected(offset):
 
 @pytest.mark.parametrize("offset", [2, 6, 10, 15], ids=["mean", "p95", "max", "loss"])
 def test_health_nonfinite_edge_stat_is_rejected(offset):
-    assert reason_of(patch(make_health().encode(), HEALTH_EDGES_AT + offset, "f", math.nan)) == "nonfinite"
+    assert reason_of(patch(make_health().encode(), 38 + offset, "f", math.nan)) == "nonfinite"
 
 
 @pytest.mark.parametrize("offset", [20, 28, 36], ids=["t0", "t1", "t2"])
@@ -515,11 +506,11 @@ def test_cmd_set_formation_without_payload_is_rejected():
 
 
 def test_health_loss_above_one_is_rejected():
-    assert reason_of(patch(make_health().encode(), HEALTH_EDGES_AT + 15, "f", 1.5)) == "range"
+    assert reason_of(patch(make_health().encode(), 38 + 15, "f", 1.5)) == "range"
 
 
 def test_health_edge_active_other_than_zero_or_one_is_rejected():
-    assert reason_of(patch(make_health().encode(), HEALTH_EDGES_AT + 19, "B", 2)) == "range"
+    assert reason_of(patch(make_health().encode(), 38 + 19, "B", 2)) == "range"
 
 
 def test_health_negative_jitter_is_rejected():
@@ -539,7 +530,7 @@ def test_health_edge_to_self_is_rejected():
 
 def test_health_duplicate_neighbour_is_rejected():
     data = make_health().encode()
-    assert reason_of(patch(data, HEALTH_EDGES_AT + 20, "H", 3)) == "range"
+    assert reason_of(patch(data, 38 + 20, "H", 3)) == "range"
 
 
 def test_timesync_request_with_nonzero_t1_is_rejected():
