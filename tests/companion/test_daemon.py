@@ -765,6 +765,21 @@ def test_subscribing_to_the_neighbours_only_decodes_only_the_schedules_in_neighb
     run(go())
 
 
+def test_with_subscribe_neighbours_the_decode_counter_runs_at_the_in_degree_times_the_tick_rate():
+    async def go():
+        cfg = make_config()
+        cfg = cfg.model_copy(update={"transport": cfg.transport.model_copy(update={"subscribe": "neighbours"})})
+        async with Fleet(cfg) as f:
+            await f.formation()
+            first = {i: (d.input.decoded, d.clock.k_now()) for i, d in f.daemons.items()}
+            await asyncio.sleep(1.5)
+            for i, d in f.daemons.items():
+                n0, k0 = first[i]
+                per_tick = (d.input.decoded - n0) / (d.clock.k_now() - k0)
+                assert per_tick == pytest.approx(len(d.ctrl.schedule_in_neighbours()), rel=0.2), i
+    run(go())
+
+
 def test_subscribing_to_everyone_hears_every_agent():
     async def go():
         async with Fleet(make_config()) as f:
