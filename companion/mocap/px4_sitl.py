@@ -27,6 +27,15 @@ Each message becomes a pose in one ENU frame shared by all instances:
 * time: the swarm clock when the datagram arrived (PX4's ``time_usec`` is its
   boot clock; on one machine the arrival is well under a millisecond later).
 
+The position comes in steps: 1e-7 deg is 1.1 cm of latitude. A mocap system
+resolves a tenth of a millimetre, and those steps, differentiated, were 0.1 m/s
+of velocity noise in the daemon's estimator and in EKF2's vision fusion. So
+each instance's position is de-quantized with the message's own ground-truth
+velocity (vx, vy, vz, 1 cm/s steps): a complementary filter that integrates
+the velocity over PX4's ``time_usec`` and pulls towards the measured position
+with time constant :data:`SMOOTH_TAU` (:class:`TruthSmoother`). It adds no
+lag (the velocity is the truth's) and is reset on a gap or a jump.
+
 MAVLink is pymavlink's: its parser (one per sender address) and its encoder;
 only the socket is ours, because one socket serves every instance.
 """
@@ -57,6 +66,10 @@ REQUEST_EVERY = 1.0  # s between SET_MESSAGE_INTERVAL requests to an instance th
 STREAM_STALE = 1.0  # s without HIL_STATE_QUATERNION: the stream stopped; ask again
 GCS_SYSID, GCS_COMPID = 255, mavlink.MAV_COMP_ID_MISSIONPLANNER  # who the bridge is on the link
 
+SMOOTH_TAU = 0.3  # s, TruthSmoother: how fast the integrated velocity is pulled to the 1 cm position steps
+SMOOTH_RESET_M = 0.1  # a measured position this far from the prediction is a jump: start again from it
+SMOOTH_MAX_GAP_S = 0.5  # a gap this long between messages: start again
+
 # WGS-84
 _A = 6378137.0
 _F = 1.0 / 298.257223563
@@ -86,6 +99,38 @@ def hil_state_to_enu(msg, origin) -> tuple[np.ndarray, np.ndarray]:
     return p, ned_quaternion_to_enu(msg.attitude_quaternion)
 
 
+def hil_velocity_enu(msg) -> np.ndarray:
+    """HIL_STATE_QUATERNION's ground-truth velocity (vx north, vy east, vz down; cm/s) in ENU m/s."""
+    return np.array([msg.vy * 0.01, msg.vx * 0.01, -msg.vz * 0.01])
+
+
+class TruthSmoother:
+    """One body's position steps (1.1 cm) smoothed with its true velocity, without lag: on each sample at
+    PX4 time ``t`` the last estimate is carried forward by the mean of the last and this velocity
+    (trapezoid), then pulled towards the measured position by dt / ``tau``. A gap longer than
+    ``max_gap``, time going back, or a measurement ``reset`` metres or more from the prediction starts
+    again from the measurement."""
+
+    def __init__(self, tau: float = SMOOTH_TAU, reset: float = SMOOTH_RESET_M, max_gap: float = SMOOTH_MAX_GAP_S):
+        self.tau, self.reset_m, self.max_gap = tau, reset, max_gap
+        self.t: float | None = None
+        self.p = np.zeros(3)
+        self.v = np.zeros(3)
+        self.resets = 0
+
+    def update(self, t: float, p_meas: np.ndarray, v: np.ndarray) -> np.ndarray:
+        dt = None if self.t is None else t - self.t
+        if dt is not None and 0.0 < dt <= self.max_gap:
+            pred = self.p + 0.5 * (self.v + v) * dt
+            if float(np.max(np.abs(p_meas - pred))) < self.reset_m:
+                self.t, self.v = t, v
+                self.p = pred + min(1.0, dt / self.tau) * (p_meas - pred)
+                return self.p.copy()
+        self.resets += self.t is not None
+        self.t, self.p, self.v = t, np.array(p_meas, dtype=float), v
+        return self.p.copy()
+
+
 def parse_udpin(url: str) -> tuple[str, int]:
     m = re.fullmatch(r"udpin:([^:]+):(\d{1,5})", url)
     if m is None:
@@ -106,6 +151,7 @@ class _Instance:
         self.acks: dict[int, int] = {}  # MAV_RESULT -> count
         self.warned = False
         self.invalid = 0
+        self.smoother = TruthSmoother()
 
 
 class Px4SitlSource(Source):
@@ -262,6 +308,7 @@ class Px4SitlSource(Source):
             except ValueError:  # an all-zero quaternion before PX4 has ground truth
                 inst.invalid += 1
                 return
+            p = inst.smoother.update(msg.time_usec * 1e-6, p, hil_velocity_enu(msg))
             sink.on_pose(inst.body.agent, t, p, q)
         elif mtype == "COMMAND_ACK" and msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             with self._lock:

@@ -21,7 +21,14 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from companion import keys, wire  # noqa: E402
 from companion.mocap.bridge import Bridge  # noqa: E402
-from companion.mocap.px4_sitl import HIL_STATE_QUATERNION, Px4SitlSource, geodetic_to_enu, hil_state_to_enu  # noqa: E402
+from companion.mocap.px4_sitl import (  # noqa: E402
+    HIL_STATE_QUATERNION,
+    Px4SitlSource,
+    TruthSmoother,
+    geodetic_to_enu,
+    hil_state_to_enu,
+    hil_velocity_enu,
+)
 from sim_harness.px4_standin import PX4StandIn  # noqa: E402
 
 from .helpers import ROOT, RecordingTransport, config, free_port, swarm_dict, write_config  # noqa: E402
@@ -92,6 +99,55 @@ def test_position_comes_from_degE7_and_millimetres():
     assert p[0] == pytest.approx(0.0, abs=1e-9)
     assert p[1] == pytest.approx(geodetic_to_enu(HOME[0] + dn, HOME[1], HOME[2], HOME)[1], abs=1e-6)
     assert p[2] == pytest.approx(2.0)
+
+
+def test_the_truth_velocity_is_north_east_down_centimetres_turned_to_enu_metres():
+    m = mavlink.MAVLink_hil_state_quaternion_message(0, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, 150, -20, 5, 0, 0, 0, 0, 0)
+    assert np.allclose(hil_velocity_enu(m), (-0.20, 1.50, -0.05))
+
+
+def _circle(rate_hz=50.0, seconds=20.0, w=1.0, r=1.0):
+    """True ENU positions and velocities of a 1 m circle, and what HIL_STATE_QUATERNION makes of them:
+    positions in degE7 / mm steps, velocities in cm/s steps."""
+    t = np.arange(0.0, seconds, 1.0 / rate_hz)
+    p = np.stack([r * np.cos(w * t), r * np.sin(w * t), 1.2 + 0.0 * t], axis=1)
+    v = np.stack([-r * w * np.sin(w * t), r * w * np.cos(w * t), 0.0 * t], axis=1)
+    north_per_deg = geodetic_to_enu(HOME[0] + 1.0, HOME[1], HOME[2], HOME)[1]
+    east_per_deg = geodetic_to_enu(HOME[0], HOME[1] + 1.0, HOME[2], HOME)[0]
+    meas = []
+    for q in p:  # ENU -> degE7 / mm -> ENU, as the bridge sees it
+        lat, lon = HOME[0] + q[1] / north_per_deg, HOME[1] + q[0] / east_per_deg
+        meas.append(geodetic_to_enu(round(lat * 1e7) * 1e-7, round(lon * 1e7) * 1e-7,
+                                    round((HOME[2] + q[2]) * 1000) * 1e-3, HOME))
+    return t, p, v, np.array(meas), np.round(v * 100) / 100
+
+
+def test_the_smoother_takes_the_centimetre_steps_out_of_the_truth_without_lag():
+    t, p, v, meas, vq = _circle()
+    s = TruthSmoother()
+    out = np.array([s.update(ti, mi, vi) for ti, mi, vi in zip(t, meas, vq)])
+    settled = t > 2.0
+    raw = np.sqrt(np.mean(np.sum((meas - p)[settled] ** 2, axis=1)))
+    smooth = np.sqrt(np.mean(np.sum((out - p)[settled] ** 2, axis=1)))
+    assert raw > 0.002  # the steps: about 3 mm rms
+    assert smooth < raw / 3
+    # and as velocity (what the daemon's estimator and EKF2 see): differences of the raw steps are noise
+    dv_raw = np.diff(meas[settled], axis=0) * 50.0 - v[settled][1:]
+    dv_smooth = np.diff(out[settled], axis=0) * 50.0 - v[settled][1:]
+    assert np.sqrt(np.mean(dv_smooth ** 2)) < np.sqrt(np.mean(dv_raw ** 2)) / 5
+    assert s.resets == 0
+
+
+def test_the_smoother_starts_again_on_a_jump_a_gap_or_time_going_back():
+    s = TruthSmoother()
+    z = np.zeros(3)
+    s.update(0.0, z, z)
+    s.update(0.02, z, z)
+    jump = np.array([1.0, 0.0, 0.0])
+    assert np.array_equal(s.update(0.04, jump, z), jump)  # teleported (a PX4 restart): not pulled in slowly
+    assert np.array_equal(s.update(2.0, z, z), z)  # 2 s without a message
+    assert np.array_equal(s.update(1.0, jump, z), jump)  # PX4's clock went back
+    assert s.resets == 3
 
 
 # ------------------------------------------------------------------ against stand-ins on UDP
