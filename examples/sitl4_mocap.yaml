@@ -58,7 +58,7 @@ vehicle:
   takeoff_altitude: 1.2
   yaw_deg: 90.0          # ENU: facing north, as SIH spawns them (no turn when OFFBOARD starts)
   hover: offboard        # hover on the daemon's mocap-fed setpoints right after take-off, not in PX4's Hold
-  hold_kp: 1.5
+  hold_kp: 2.5            # 1.5 wandered 0.04-0.09 m rms in SITL hover; 2.5: 0.026-0.051 (smoothed truth, 2 runs)
   hold_ki: 0.3
 
 control:                 # protocol (5) on an internal reference the vehicle tracks (docs/control.md)
