@@ -29,6 +29,19 @@ _REFUSED = {  # security.CommandVerifier's reasons, for the log
 }
 
 
+_CMD_TARGET_AT = wire.HEADER.size + 1  # CMD: command u8, then target u16 (docs/wire_format.md)
+
+
+def _for_someone_else(payload: bytes, agent_id: int) -> bool:
+    """A CMD frame (signed or not: the trailer follows the frame) whose target is another agent. Read from the
+    bytes before anything else: at N = 32 a ground retrying START for one agent had every other daemon verify
+    each copy's signature and spend its command rate bucket on it."""
+    if len(payload) < _CMD_TARGET_AT + 2 or payload[:2] != wire.MAGIC or payload[3] != wire.Kind.CMD:
+        return False
+    target = int.from_bytes(payload[_CMD_TARGET_AT:_CMD_TARGET_AT + 2], "little")
+    return target not in (0, agent_id)
+
+
 class NetworkInput:
     """Agent ``agent_id``'s gate for STATE, the ground heartbeat and CMD."""
 
@@ -42,6 +55,7 @@ class NetworkInput:
         self.drop_log = DropLog(DROP_LOG_S)
         self.ground_heard: float | None = None  # receive time of the last ground heartbeat (None: never)
         self.decoded = 0  # STATE messages decoded (the cost that transport.subscribe: neighbours bounds)
+        self.not_for_us = 0  # CMD frames addressed to another agent, ignored unread
 
     def state(self, key: str, payload: bytes, recv_time: float) -> bool:
         """A neighbour's STATE into the table; True when it was taken."""
@@ -97,6 +111,9 @@ class NetworkInput:
         # (only someone who could forge any command can use up the ground's)
         ground = (len(payload) >= wire.HEADER.size and payload[:2] == wire.MAGIC
                   and int.from_bytes(payload[4:6], "little") == GROUND_ID)
+        if _for_someone_else(payload, self.id):
+            self.not_for_us += 1  # ignoring it is what a verified copy would come to: no bucket, no signature check
+            return None
         if not self.limit.allow(("cmd", ground), recv_time):
             self.drops.record("rate_limited")
             self.drop_log.drop(log, "CMD", "rate_limited", recv_time, "command dropped: rate_limited: more than "

@@ -86,6 +86,32 @@ def test_a_command_for_another_agent_is_not_this_agents():
     assert net.command(cmd(wire.Command.LAND, target=2), T0) is None
 
 
+def test_commands_for_other_agents_cost_this_agent_no_rate_bucket():
+    net, _ = intake()
+    n = int(10 * net.limit.burst)
+    for _ in range(n):  # a ground retrying one agent's START, fast
+        assert net.command(cmd(wire.Command.START, target=3, epoch=T0 + 3.0), T0) is None
+    got = net.command(cmd(wire.Command.LAND), T0)  # then a LAND for everyone, at the same instant
+    assert got is not None and got.command == wire.Command.LAND
+    assert net.not_for_us == n and net.drops.get("rate_limited") == 0
+
+
+def test_a_signed_command_for_another_agent_is_not_even_verified():
+    class Verifier:
+        calls = 0
+
+        def verify(self, payload, now):
+            Verifier.calls += 1
+            return payload[:-4], None
+
+    net, _ = intake()
+    net.verifier = Verifier()
+    assert net.command(cmd(wire.Command.LAND, target=2) + b"sig!", T0) is None
+    assert Verifier.calls == 0
+    assert net.command(cmd(wire.Command.LAND, target=1) + b"sig!", T0) is not None
+    assert Verifier.calls == 1
+
+
 def test_the_ground_heartbeat_is_timed_on_arrival():
     net, _ = intake()
     hb = wire.Health(sender=GROUND_ID, seq=1, send_time=T0, mode=wire.FlightMode.IDLE).encode()
