@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import sys
 import threading
 import time
@@ -120,7 +121,11 @@ class Watchdog(threading.Thread):
         return " <- ".join(f"{f.name} ({f.filename.rsplit('/', 2)[-1]}:{f.lineno})" for f in reversed(stack))
 
     def run(self) -> None:
-        while not self._stop.wait(self.timeout / 2):
+        # wake when the last kick would be ``timeout`` old, not on a fixed poll: a stall is caught at timeout
+        # (not up to 1.5 timeout), and a loop kicking every tick wakes this thread every timeout - T, not
+        # every timeout / 2 (each wake-up costs CPU; benchmarks/bench_wakeup.py)
+        wait = self.timeout / 2
+        while not self._stop.wait(wait):
             now = self.clock()
             if self.armed and self.timer.expired(now):
                 stalled = self.timer.age(now)
@@ -135,6 +140,15 @@ class Watchdog(threading.Thread):
                               stalled * 1e3, self.where() or "unknown")
                 self.fired += 1
                 self.timer.kick(now)  # re-send every timeout while stalled
+            wait = self.next_wait(now)
+
+    def next_wait(self, now: float) -> float:
+        """How long to sleep: until the last kick is ``timeout`` old (at least timeout / 20, so an early wake
+        never spins); timeout / 2 before the first kick."""
+        age = self.timer.age(now)
+        if not math.isfinite(age):
+            return self.timeout / 2
+        return min(self.timeout, max(self.timeout - age, self.timeout / 20))
 
     def stop(self) -> None:
         self._stop.set()

@@ -133,3 +133,16 @@ def test_the_watchdog_names_where_the_stalled_loop_was_and_counts_a_stall_once(c
     assert wd.stalls == 1
     stalls = [r.getMessage() for r in caplog.records if "stalled" in r.getMessage()]
     assert len(stalls) == 1 and "a_loop_busy_in_here" in stalls[0], stalls
+
+
+def test_the_watchdog_sleeps_until_the_last_kick_would_be_a_timeout_old():
+    from companion.actions import Watchdog
+
+    now = [100.0]
+    wd = Watchdog(object(), timeout=0.2, clock=lambda: now[0])
+    wd.timer = type(wd.timer)(0.2)  # never kicked
+    assert wd.next_wait(100.0) == pytest.approx(0.1)
+    wd.kick(streaming=True)  # at 100.0
+    assert wd.next_wait(100.05) == pytest.approx(0.15)  # a stall from now is caught at exactly 0.2 s
+    assert wd.next_wait(100.199) == pytest.approx(0.01)  # never a spin on an early wake
+    assert wd.next_wait(100.5) == pytest.approx(0.01)
