@@ -3,7 +3,10 @@
 import asyncio
 import time
 
-from companion.clock import SwarmClock, Ticker
+import pytest
+
+from companion.clock import SPIN, SwarmClock, Ticker
+from tests.companion.virtual_time import VirtualClock
 
 
 def test_k_is_the_floor_of_time_over_T():
@@ -13,17 +16,24 @@ def test_k_is_the_floor_of_time_over_T():
 
 
 def test_ticks_land_on_the_grid_without_drift():
-    c = SwarmClock(T=0.02)
+    # virtual time: every wake-up of the loop 1 ms past the spin window, as on a loaded machine, every time
+    vt = VirtualClock(wake_late=SPIN + 0.001)
+    c = SwarmClock(T=0.02, now=vt.time)
 
     async def go():
         t = Ticker(c)
-        out = [await t.next() for _ in range(25)]
+        out = []
+        for _ in range(25):
+            k, late = await t.next()
+            out.append((k, late, vt.time() - c.t_of(k)))
         return out, t.missed
-    out, missed = asyncio.run(go())
-    ks = [k for k, _ in out]
+    out, missed = vt.run(go())
+    ks = [k for k, _, _ in out]
     assert ks == list(range(ks[0], ks[0] + 25))
     assert missed == 0
-    assert max(late for _, late in out) < 0.02
+    # each tick is its grid time plus that one wake-up's lateness: the lateness never adds up from tick to tick
+    for _, late, behind_grid in out:
+        assert late == pytest.approx(0.001, abs=1e-9) and behind_grid == pytest.approx(0.001, abs=1e-9)
 
 
 def test_a_late_loop_skips_the_passed_ticks_and_counts_them():

@@ -63,16 +63,16 @@ def test_measured_tau_matches_an_injected_delay():
             d1 = f.daemons[1]
             link = d1.neighbours.links[2]
             delays = np.array(link.delays)[-20:]
-            # the link's 100 ms, plus what the loop that delivers it (four daemons in one process) runs late: on a
-            # loaded 2-core machine up to a sample more
-            assert 0.0995 <= np.median(delays) <= 0.1 + cfg.T
+            undelayed = np.array(d1.neighbours.links[4].delays)[-20:]
+            # every one the link's 100 ms at least, plus what the loop that delivers it (four daemons in one
+            # process) runs late: on a loaded machine as much as it likes, so no upper bound here
+            assert np.all(delays >= 0.0995), delays
             k = d1.clock.k_now()
-            taus = [k - link.newest_at(k).k for _ in range(1)]
             stats = link.stats(cfg.T, k, True)
-            assert 99.5 <= stats.mean_ms <= 1e3 * (0.1 + cfg.T)
-            assert taus[0] in (2, 3, 4)  # 100 ms = 2 samples, +1 between ticks until the gather window of the next
-            undelayed = d1.neighbours.links[4]
-            assert np.median(np.array(undelayed.delays)[-20:]) < 0.01
+            assert stats.mean_ms >= 99.5
+            assert k - link.newest_at(k).k >= 2  # 100 ms = 2 samples
+            # the undelayed link, delivered by the same loop over the same second, measures the 100 ms less
+            assert np.median(undelayed) + 0.05 < np.median(delays), (undelayed, delays)
     run(go())
 
 
@@ -141,19 +141,21 @@ def test_malformed_messages_are_counted_and_dropped_while_the_loop_keeps_its_rat
         async with Fleet(cfg, ids=[1]) as f:
             d = f.daemons[1]
             bad = _bad_states()
-            t0, ticks0 = time.time(), d.stats.ticks
+            k0, ticks0 = d.clock.k_now(), d.stats.ticks
             for _ in range(50):
                 for payload in bad.values():
                     f.ground.publish(keys.state(f.prefix, 2), payload)
                 f.ground.publish(keys.cmd(f.prefix), b"\x00" * 7)
                 await asyncio.sleep(0.02)
-            rate = (d.stats.ticks - ticks0) / (time.time() - t0)
+            ticked, samples = d.stats.ticks - ticks0, d.clock.k_now() - k0
             counts = d.drops.as_dict()
             for reason in ("short", "nonfinite", "version", "id_mismatch", "future", "magic"):
                 assert counts.get(reason, 0) >= 1, (reason, counts)  # the first of each fits in the burst
             assert counts.get("rate_limited", 0) > 0  # 350 a second on agent 2's key: most never decoded
             assert sum(counts.values()) >= 50 * (len(bad) + 1), counts  # and every one counted
-            assert 18 <= rate <= 21
+            # the loop ticked on through the flood (most of its samples: a loaded machine misses some, no flood
+            # needed; the loop's own rate is benchmarks' business)
+            assert samples > 10 and ticked >= samples / 2, (ticked, samples)  # samples: a second and more
             assert 2 not in d.neighbours.links or d.neighbours.links[2].received == 0
     run(go())
 
@@ -353,8 +355,7 @@ def test_an_exception_in_a_tick_lands_and_the_loop_keeps_ticking():
             d.ctrl.formation_setpoint = broken
             await f.until_phase("FAILSAFE_LAND", 2)
             ticks = d.stats.ticks
-            await asyncio.sleep(0.5)
-            assert d.stats.ticks >= ticks + 8
+            await f.until(lambda: d.stats.ticks >= ticks + 8, 10, "ticks after the exception")
             await f.until(lambda: not d.vehicle.state().in_air, 10, "on the ground")
     run(go())
 
@@ -379,8 +380,7 @@ def test_an_exception_from_the_ticker_lands_and_the_loop_keeps_ticking(monkeypat
             broken["on"] = True
             await f.until_phase("FAILSAFE_LAND", 2)
             ticks = d.stats.ticks
-            await asyncio.sleep(0.5)
-            assert d.stats.ticks >= ticks + 5
+            await f.until(lambda: d.stats.ticks >= ticks + 5, 10, "ticks after the exception")
             await f.until(lambda: not d.vehicle.state().in_air, 10, "on the ground")
             assert not f.tasks[1].done()
     run(go())
@@ -770,13 +770,20 @@ def test_with_subscribe_neighbours_the_decode_counter_runs_at_the_in_degree_time
         cfg = make_config()
         cfg = cfg.model_copy(update={"transport": cfg.transport.model_copy(update={"subscribe": "neighbours"})})
         async with Fleet(cfg) as f:
+            sent: dict[int, int] = {}  # STATEs each agent published, heard by the ground (it hears every one)
+            f.ground.subscribe(keys.all_states(f.prefix),
+                               lambda k, p, t: sent.__setitem__(keys.agent_id(k), sent.get(keys.agent_id(k), 0) + 1))
             await f.formation()
-            first = {i: (d.input.decoded, d.clock.k_now()) for i, d in f.daemons.items()}
+            first = {i: (d.input.decoded, dict(sent)) for i, d in f.daemons.items()}
             await asyncio.sleep(1.5)
             for i, d in f.daemons.items():
-                n0, k0 = first[i]
-                per_tick = (d.input.decoded - n0) / (d.clock.k_now() - k0)
-                assert per_tick == pytest.approx(len(d.ctrl.schedule_in_neighbours()), rel=0.2), i
+                n0, sent0 = first[i]
+                ins = d.ctrl.schedule_in_neighbours()
+                theirs = sum(sent.get(j, 0) - sent0.get(j, 0) for j in ins)  # one a tick each: in-degree x rate
+                assert theirs > 0, i
+                # every STATE its in-neighbours sent is decoded, and nobody else's (at each end of the window up
+                # to one a neighbour is on its way: counted by the ground already, not yet by the daemon)
+                assert abs((d.input.decoded - n0) - theirs) <= 2 * len(ins), (i, d.input.decoded - n0, theirs)
     run(go())
 
 

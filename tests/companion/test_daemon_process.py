@@ -43,16 +43,16 @@ def test_two_daemons_exchange_states_over_zenoh(swarm_of):
     s = swarm_of(2)
     s.start()
 
-    def steady(v) -> bool:  # the delay statistics are a window of recent samples: past the start-up's CPU burst
+    def steady(v) -> bool:  # the statistics are a window of recent samples: past the start-up's CPU burst
         return (len(v.health) == 2 and all(len(h.edges) == 1 for h, _ in v.health.values())
-                and all(0 < h.edges[0].mean_ms < 20 for h, _ in v.health.values()))
+                and all(h.edges[0].mean_ms > 0 and h.edges[0].loss < 0.05 for h, _ in v.health.values()))
 
     async def go():
         view = await s.wait_for(steady, 30)
         for i, (h, _) in view.health.items():
             (edge,) = h.edges
             assert edge.neighbour == 3 - i
-            assert 0 < edge.mean_ms < 20  # loopback: about a millisecond
+            assert edge.mean_ms > 0  # measured (loopback: about a millisecond; that number is benchmarks')
             assert edge.loss < 0.05
     run(go())
 

@@ -187,7 +187,7 @@ def test_notifier_watchdog_interval_uses_its_environment():
 
 def test_a_full_receiver_queue_never_blocks_the_sender(tmp_path):
     import socket as _socket
-    import time as _time
+    import threading
 
     from companion.sdnotify import SdNotifier
 
@@ -195,9 +195,14 @@ def test_a_full_receiver_queue_never_blocks_the_sender(tmp_path):
     rx = _socket.socket(_socket.AF_UNIX, _socket.SOCK_DGRAM)
     rx.bind(str(path))  # never read: the queue fills up
     n = SdNotifier({"NOTIFY_SOCKET": str(path)})
-    t0 = _time.monotonic()
-    results = [n.watchdog() for _ in range(2000)]
-    assert _time.monotonic() - t0 < 2.0
-    assert results[0] is True and results[-1] is False
-    n.close()
-    rx.close()
+    results = []
+    sender = threading.Thread(target=lambda: results.extend(n.watchdog() for _ in range(2000)), daemon=True)
+    sender.start()
+    sender.join(60)  # only so that a blocking send fails the test instead of hanging it: the queue is never read
+    try:
+        assert not sender.is_alive(), "a send blocked on the full queue"
+        assert len(results) == 2000
+        assert results[0] is True and results[-1] is False  # the send that found the queue full failed at once
+    finally:
+        n.close()
+        rx.close()

@@ -133,7 +133,7 @@ def test_chronyc_that_hangs_is_unknown_after_the_timeout(tmp_path):
     chronyc = _chronyc(tmp_path, "exec sleep 10\n")
     t0 = time.monotonic()
     q = read_time_quality("chrony", chronyc=chronyc, timeout=0.3)
-    assert time.monotonic() - t0 < 3
+    assert time.monotonic() - t0 >= 0.3  # it gave chronyc its timeout (waiting the 10 s out gives no such detail)
     assert q.synced is None and "did not answer within 0.3 s" in q.detail
 
 
@@ -289,11 +289,13 @@ def test_monitor_run_refreshes_every_period_and_survives_a_failing_reader():
 
     async def main():
         task = asyncio.create_task(mon.run())
-        await asyncio.sleep(0.3)
+        deadline = time.monotonic() + 10  # every 0.02 s: only a monitor that stopped takes that long
+        while len(calls) < 4 and time.monotonic() < deadline:
+            await asyncio.sleep(0.02)
         task.cancel()
 
     asyncio.run(main())
-    assert len(calls) >= 4 and set(calls) == {"chrony"}
+    assert len(calls) >= 4 and set(calls) == {"chrony"}  # refreshed on after the reader that raised
     assert mon.latest.synced is True
 
 

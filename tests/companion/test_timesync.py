@@ -7,14 +7,16 @@ import logging
 import re
 import socket
 import time
+from types import SimpleNamespace
 
 import pytest
 
-from companion import keys, wire
+from companion import keys, timesync, wire
 from companion.config import TransportConfig
 from companion.timesync import ClockSync
 from companion.transport.memory import MemoryBus
 from companion.transport.zenoh_transport import ZenohTransport
+from tests.companion.virtual_time import VirtualClock
 
 P = "tsync"
 
@@ -71,6 +73,21 @@ def logged_offset_ms(record: logging.LogRecord) -> float:
     return float(m.group(1))
 
 
+def logged_round_trip_ms(message: str) -> float:
+    m = re.search(r"round trip ([0-9.]+) ms", message)
+    assert m, message
+    return float(m.group(1))
+
+
+def vrun(vt: VirtualClock, coro, timeout: float = 15.0):
+    """``run`` on the virtual clock ``vt``: the memory bus's delays and the sleeps take no real time and are
+    exact, so the clocks ``vt.time`` (and shifts of it) give exact offsets and round trips."""
+    async def bounded():
+        return await asyncio.wait_for(coro, timeout)
+
+    return vt.run(bounded())
+
+
 # ------------------------------------------------------------------ over zenoh
 
 
@@ -85,12 +102,15 @@ def test_clock_sync_between_two_zenoh_transports(caplog):
             assert key == keys.time(P, 1)
             client = ClockSync(b, P, 2, timeout=1.0)
             await poll_until_answered(client, 1)
-            for _ in range(8):
-                assert await client.poll(1) is not None
+            replies, no_reply = client.stats["replies"], client.stats["no_reply"]
+            for _ in range(8):  # each answered (a loaded machine's round trip over 50 ms is rejected, not lost)
+                await client.poll(1)
+            assert (client.stats["replies"] - replies, client.stats["no_reply"] - no_reply) == (8, 0)
             offset, delay, age = client.offsets()[1]
-            assert abs(offset) < 0.005
-            assert 0.0 < delay < 0.05
-            assert 0.0 <= age < 2.0
+            # one clock at both ends: the measured offset is within the sample's own uncertainty, delay / 2
+            assert 0.0 < delay <= client.max_round_trip
+            assert abs(offset) <= delay / 2 + 1e-6
+            assert age >= 0.0
             assert server.stats["served"] >= 9
             assert client.stats["malformed"] == 0
             assert warnings_for(caplog, 1) == []
@@ -121,11 +141,12 @@ def test_shifted_server_clock_is_measured_and_warned(caplog):
             for _ in range(4):
                 await client.poll(1)
             offset, delay, _age = client.offsets()[1]
-            assert offset == pytest.approx(0.2, abs=0.005)
             assert delay > 0
+            assert abs(offset - 0.2) <= delay / 2 + 1e-6  # the 200 ms shift, within the sample's uncertainty
             w = warnings_for(caplog, 1)
             assert len(w) == 1  # once per peer, not once per poll
-            assert logged_offset_ms(w[0]) == pytest.approx(200, abs=5)
+            rt = logged_round_trip_ms(w[0].getMessage())
+            assert abs(logged_offset_ms(w[0]) - 200) <= rt / 2 + 0.1  # (0.1: the log's rounding)
         finally:
             await a.close()
             await b.close()
@@ -137,47 +158,54 @@ def test_shifted_server_clock_is_measured_and_warned(caplog):
 
 
 def test_symmetric_delay_gives_zero_offset_and_the_round_trip():
+    vt = VirtualClock()
+
     async def main():
         bus, a, b = await memory_pair()
         bus.set_link("a", "b", delay=0.01, symmetric=True)
-        ClockSync().serve(a, P, 1)
-        client = ClockSync(b, P, 2)
+        ClockSync(clock=vt.time).serve(a, P, 1)
+        client = ClockSync(b, P, 2, clock=vt.time)
         for _ in range(3):
             await client.poll(1)
         offset, delay, _ = client.offsets()[1]
-        assert abs(offset) < 0.003
-        assert delay == pytest.approx(0.02, abs=0.01)
+        assert offset == pytest.approx(0.0, abs=1e-9)
+        assert delay == pytest.approx(0.02, abs=1e-9)
 
-    run(main())
+    vrun(vt, main())
 
 
 def test_lowest_delay_sample_of_the_last_window_wins():
+    vt = VirtualClock()
+
     async def main():
         bus, a, b = await memory_pair()
-        ClockSync().serve(a, P, 1)
-        client = ClockSync(b, P, 2, window=8)
+        ClockSync(clock=vt.time).serve(a, P, 1)
+        client = ClockSync(b, P, 2, window=8, clock=vt.time)
         await client.poll(1)  # fast sample (no delay): becomes the estimate
         fast = client.offsets()[1]
+        assert fast[:2] == pytest.approx((0.0, 0.0), abs=1e-9)
         bus.set_link("b", "a", delay=0.03)  # request path only: asymmetric, biases the offset
         for _ in range(3):
             o, d = await client.poll(1)
-            assert d > 0.025 and o > 0.01  # half the asymmetry: the server looks ahead
+            assert d == pytest.approx(0.03, abs=1e-9) and o == pytest.approx(0.015, abs=1e-9)  # half the asymmetry
         assert client.offsets()[1][:2] == fast[:2]
         for _ in range(8):  # the fast sample falls out of the window
             await client.poll(1)
-        assert client.offsets()[1][1] > 0.025
+        assert client.offsets()[1][1] == pytest.approx(0.03, abs=1e-9)
 
-    run(main())
+    vrun(vt, main())
 
 
 def test_warning_once_until_recovered(caplog):
     caplog.set_level(logging.INFO, logger="companion.timesync")
 
+    vt = VirtualClock()
+
     async def main():
         bus, a, b = await memory_pair()
         shift = [0.5]
-        ClockSync(clock=lambda: time.time() + shift[0]).serve(a, P, 1)
-        client = ClockSync(b, P, 2, warn_offset=0.05, window=2)
+        ClockSync(clock=lambda: vt.time() + shift[0]).serve(a, P, 1)
+        client = ClockSync(b, P, 2, warn_offset=0.05, window=2, clock=vt.time)
         for _ in range(5):
             await client.poll(1)
         assert len(warnings_for(caplog, 1)) == 1
@@ -185,14 +213,14 @@ def test_warning_once_until_recovered(caplog):
         for _ in range(3):
             await client.poll(1)
         assert any("back within" in r.getMessage() for r in caplog.records)
-        assert abs(client.offsets()[1][0]) < 0.01
+        assert client.offsets()[1][0] == pytest.approx(0.0, abs=1e-9)
         shift[0] = -0.3
         for _ in range(3):
             await client.poll(1)
         w = warnings_for(caplog, 1)
-        assert len(w) == 2 and logged_offset_ms(w[1]) == pytest.approx(-300, abs=5)
+        assert len(w) == 2 and logged_offset_ms(w[1]) == pytest.approx(-300, abs=0.1)
 
-    run(main())
+    vrun(vt, main())
 
 
 def test_malformed_and_mismatched_replies_are_counted_not_raised():
@@ -232,40 +260,54 @@ def test_server_ignores_bad_requests():
     assert sync.stats["bad_requests"] == 2 and sync.stats["served"] == 1
 
 
-def test_run_polls_every_peer_until_cancelled():
+def on_the_virtual_clock(monkeypatch, vt: VirtualClock) -> None:
+    """ClockSync.run paces its polls by time.monotonic: make that the virtual clock too."""
+    monkeypatch.setattr(timesync, "time", SimpleNamespace(monotonic=vt.monotonic, time=vt.time))
+
+
+def test_run_polls_every_peer_until_cancelled(monkeypatch):
+    vt = VirtualClock()
+    on_the_virtual_clock(monkeypatch, vt)
+
     async def main():
         bus = MemoryBus()
         ts = [bus.transport(str(i)) for i in (1, 2, 3)]
         for t in ts:
             await t.start()
         for i, t in zip((1, 2, 3), ts):
-            ClockSync().serve(t, P, i)
-        client = ClockSync(ts[0], P, 1)
+            ClockSync(clock=vt.time).serve(t, P, i)
+        client = ClockSync(ts[0], P, 1, clock=vt.time)
         task = asyncio.create_task(client.run([1, 2, 3], period=0.02))
         await asyncio.sleep(0.15)
         task.cancel()
         with pytest.raises(asyncio.CancelledError):
             await task
         assert set(client.offsets()) == {2, 3}  # not itself
-        assert client.stats["polls"] >= 6
+        assert client.stats["polls"] >= 6  # 2 peers every 0.02 s for 0.15 s
+        polls = client.stats["polls"]
+        await asyncio.sleep(0.1)
+        assert client.stats["polls"] == polls  # cancelled: no more
 
-    run(main())
+    vrun(vt, main())
 
 
-def test_run_spreads_the_polls_over_the_period_instead_of_a_burst():
+def test_run_spreads_the_polls_over_the_period_instead_of_a_burst(monkeypatch):
+    vt = VirtualClock()
+    on_the_virtual_clock(monkeypatch, vt)
+
     async def main():
         bus = MemoryBus()
         ts = [bus.transport(str(i)) for i in range(1, 6)]
         for t in ts:
             await t.start()
         for i, t in enumerate(ts, 1):
-            ClockSync().serve(t, P, i)
-        client = ClockSync(ts[0], P, 1)
+            ClockSync(clock=vt.time).serve(t, P, i)
+        client = ClockSync(ts[0], P, 1, clock=vt.time)
         asked: list[float] = []
         real = client.poll
 
         async def poll(p):
-            asked.append(time.monotonic())
+            asked.append(vt.monotonic())
             return await real(p)
 
         client.poll = poll
@@ -274,10 +316,10 @@ def test_run_spreads_the_polls_over_the_period_instead_of_a_burst():
         task.cancel()
         with pytest.raises(asyncio.CancelledError):
             await task
-        assert len(asked) == 4  # four peers, one every 0.1 s: all four in the period, not at once
-        assert min(b - a for a, b in zip(asked, asked[1:])) > 0.05
+        assert len(asked) == 4  # four peers, one every 0.1 s: three of them still to come at 0.35 s, not at once
+        assert [b - a for a, b in zip(asked, asked[1:])] == pytest.approx([0.1] * 3, abs=1e-9)
 
-    run(main())
+    vrun(vt, main())
 
 
 def test_poll_without_transport_is_a_programming_error():
@@ -316,7 +358,7 @@ def test_a_shared_clock_under_load_is_never_warned_about(caplog):
             assert client.stats["rejected"] >= 3, client.stats
             assert 1 not in client.offsets()
             slow = [r.getMessage() for r in caplog.records if "rejected" in r.getMessage()]
-            assert slow and "round trip 8" in slow[0]  # the sample really was ~800 ms and one-sided
+            assert slow and logged_round_trip_ms(slow[0]) >= 800  # the sample really held the 800 ms queueing
             assert warnings_for(caplog, 1) == []
         finally:
             await a.close()
@@ -325,13 +367,13 @@ def test_a_shared_clock_under_load_is_never_warned_about(caplog):
     run(main())
 
 
-async def loaded_link(reply_delay: float, server_ahead: float = 0.0) -> ClockSync:
+async def loaded_link(vt: VirtualClock, reply_delay: float, server_ahead: float = 0.0) -> ClockSync:
     """A client (agent 2) of agent 1 whose replies take ``reply_delay`` s (one leg only);
-    agent 1's clock is ``server_ahead`` s ahead."""
+    agent 1's clock is ``server_ahead`` s ahead. Both on the virtual clock ``vt``."""
     bus, a, b = await memory_pair()
     bus.set_link("a", "b", delay=reply_delay)  # server -> client only
-    ClockSync(clock=lambda: time.time() + server_ahead).serve(a, P, 1)
-    return ClockSync(b, P, 2, warn_offset=0.01)
+    ClockSync(clock=lambda: vt.time() + server_ahead).serve(a, P, 1)
+    return ClockSync(b, P, 2, warn_offset=0.01, clock=vt.time)
 
 
 def test_an_offset_within_the_samples_own_uncertainty_is_not_skew(caplog):
@@ -339,42 +381,42 @@ def test_an_offset_within_the_samples_own_uncertainty_is_not_skew(caplog):
     20 ms behind: more than the 10 ms bound, but within 10 ms + delay / 2. No warning."""
     caplog.set_level(logging.INFO, logger="companion.timesync")
 
+    vt = VirtualClock()
+
     async def main():
-        client = await loaded_link(reply_delay=0.04)
-        got = []
-        for _ in range(20):  # a loaded machine can push a round trip past the 50 ms bound: that one is rejected
-            sample = await client.poll(1)
-            if sample is not None:
-                got.append(sample)
-            if len(got) == 4:
-                break
-        assert len(got) == 4
+        client = await loaded_link(vt, reply_delay=0.04)
+        got = [await client.poll(1) for _ in range(4)]
+        assert got == [pytest.approx((-0.02, 0.04), abs=1e-9)] * 4
         for offset, delay in got:
             assert offset < -0.01  # beyond the 10 ms bound on its face
             assert abs(offset) <= 0.01 + delay / 2  # but within the sample's own uncertainty
         assert warnings_for(caplog, 1) == []
 
-    run(main())
+    vrun(vt, main())
 
 
 def test_a_skewed_clock_still_warns_under_the_same_load(caplog):
     caplog.set_level(logging.INFO, logger="companion.timesync")
 
+    vt = VirtualClock()
+
     async def main():
-        client = await loaded_link(reply_delay=0.04, server_ahead=0.3)
+        client = await loaded_link(vt, reply_delay=0.04, server_ahead=0.3)
         for _ in range(3):
             await client.poll(1)
         w = warnings_for(caplog, 1)
-        assert len(w) == 1 and logged_offset_ms(w[0]) == pytest.approx(280, abs=6)  # 300 - 40 / 2
+        assert len(w) == 1 and logged_offset_ms(w[0]) == pytest.approx(280, abs=0.1)  # 300 - 40 / 2
 
-    run(main())
+    vrun(vt, main())
 
 
 def test_rejected_samples_never_displace_the_estimate():
+    vt = VirtualClock()
+
     async def main():
         bus, a, b = await memory_pair()
-        ClockSync().serve(a, P, 1)
-        client = ClockSync(b, P, 2, window=2, max_round_trip=0.05)
+        ClockSync(clock=vt.time).serve(a, P, 1)
+        client = ClockSync(b, P, 2, window=2, max_round_trip=0.05, clock=vt.time)
         await client.poll(1)
         fast = client.offsets()[1][:2]
         bus.set_link("a", "b", delay=0.08)  # 80 ms round trips: every one rejected
@@ -383,7 +425,7 @@ def test_rejected_samples_never_displace_the_estimate():
         assert client.stats["rejected"] == 4 and client.stats["replies"] == 5
         assert client.offsets()[1][:2] == fast
 
-    run(main())
+    vrun(vt, main())
 
 
 def test_max_round_trip_must_be_positive():

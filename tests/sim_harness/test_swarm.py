@@ -48,14 +48,14 @@ class Listener:
             self.arrivals.setdefault(msg.sender, []).append((recv, msg.k))
 
     def gaps(self, t0: float, t1: float) -> dict:
-        """Per agent, the longest time between two arrivals (ms) and the samples missing, from t0 to t1."""
+        """Per agent, of the samples heard from t0 to t1: the longest run of samples (k) never heard between two
+        heard ones, the samples missing, and the samples heard. Counted in the sender's samples, not in this
+        process's arrival times (which a loaded machine stretches)."""
         out = {}
         for j, arr in self.arrivals.items():
-            inside = [(t, k) for t, k in arr if t0 <= t < t1]
-            ks = {k for _, k in inside}
-            ts = [t for t, _ in inside]
-            out[j] = {"gap_ms": max((b - a) * 1e3 for a, b in zip(ts, ts[1:])),
-                      "missing": (max(ks) - min(ks) + 1 - len(ks)), "samples": len(ks)}
+            ks = sorted({k for t, k in arr if t0 <= t < t1})
+            out[j] = {"gap_samples": max((b - a - 1 for a, b in zip(ks, ks[1:])), default=0),
+                      "missing": (ks[-1] - ks[0] + 1 - len(ks)) if ks else 0, "samples": len(ks)}
         return out
 
 
@@ -103,8 +103,8 @@ def test_losing_a_router_leaves_peer_daemons_hearing_each_other(two_router_swarm
         assert all(nb["used"] for tk in after for nb in tk.get("neighbours") or ()), "an edge went stale"
     heard = listener.gaps(t_kill, t_kill + 3.0)
     assert set(heard) == set(s.agents)
-    for j, g in heard.items():
-        assert g["gap_ms"] < s.cfg.safety.neighbour_timeout * 1e3, (j, g)
+    for j, g in heard.items():  # no run of lost samples as long as the neighbour timeout
+        assert g["samples"] > 0 and g["gap_samples"] < s.cfg.safety.neighbour_timeout / s.cfg.T, (j, g)
 
 
 def test_a_real_time_priority_out_of_range_is_refused_naming_the_range():

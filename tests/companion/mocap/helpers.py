@@ -69,10 +69,11 @@ class RecordingTransport:
 
 
 class ScriptedSource(Source):
-    """Frames every ``period`` s; ``script(k)`` gives frame k's poses as {agent: (position, quaternion)}."""
+    """Frames every ``period`` s; ``script(k)`` gives frame k's poses as {agent: (position, quaternion)};
+    ``clock`` dates each frame's capture (the swarm clock, ``time.time``, unless given)."""
 
-    def __init__(self, cfg, script, period: float = 0.01, frames: int | None = None):
-        super().__init__(cfg, [Body(a.id, a.id, f"body {a.id}") for a in cfg.agents])
+    def __init__(self, cfg, script, period: float = 0.01, frames: int | None = None, clock=time.time):
+        super().__init__(cfg, [Body(a.id, a.id, f"body {a.id}") for a in cfg.agents], clock)
         self.script, self.period, self.frames = script, period, frames
 
     @classmethod

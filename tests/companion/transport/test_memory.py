@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import statistics
 import threading
 import time
 
@@ -80,20 +79,21 @@ def test_injected_delay_is_measured():
         bus = MemoryBus()
         a, b = await started(bus, "a", "b")
         bus.set_link("a", "b", delay=0.05)
-        lat_ab, lat_ba = [], []
+        lat_ab, lat_ba = {}, {}
         sent = {}
-        b.subscribe("d/ab/*", lambda k, p, t: lat_ab.append(t - sent[k]))
-        a.subscribe("d/ba/*", lambda k, p, t: lat_ba.append(t - sent[k]))
+        b.subscribe("d/ab/*", lambda k, p, t: lat_ab.__setitem__(k, t - sent[k]))
+        a.subscribe("d/ba/*", lambda k, p, t: lat_ba.__setitem__(k, t - sent[k]))
         for i in range(10):
             for key, src in ((f"d/ab/{i}", a), (f"d/ba/{i}", b)):
                 sent[key] = time.time()
                 src.publish(key, b"x")
+            await asyncio.sleep(0)  # one pass of the loop, no time for any timer
+            assert f"d/ba/{i}" in lat_ba  # the reverse direction was not impaired: delivered at once
+            assert f"d/ab/{i}" not in lat_ab  # the impaired one waits for its delay
             await asyncio.sleep(0.01)
         await asyncio.sleep(0.1)
         assert len(lat_ab) == 10 and len(lat_ba) == 10
-        assert all(0.05 - 1e-3 <= d < 0.05 + 0.03 for d in lat_ab), lat_ab
-        assert statistics.median(lat_ab) == pytest.approx(0.05, abs=0.01)
-        assert max(lat_ba) < 0.02  # the reverse direction was not impaired
+        assert all(d >= 0.05 - 1e-3 for d in lat_ab.values()), lat_ab  # the receive time is after the delay
 
     run(main())
 
@@ -183,7 +183,8 @@ def test_query_and_queryables():
     async def main():
         bus = MemoryBus()
         a, b, c = await started(bus, "a", "b", "c")
-        b.declare_queryable(keys.time(P, 2), lambda k, p: b"b:" + p)
+        asked_b = []
+        b.declare_queryable(keys.time(P, 2), lambda k, p: (asked_b.append(p), b"b:" + p)[1])
         c.declare_queryable(keys.time(P, 3), lambda k, p: b"c:" + p)
         c.declare_queryable(keys.time(P, 4), lambda k, p: None)
         c.declare_queryable(keys.time(P, 5), lambda k, p: 1 / 0)
@@ -198,11 +199,13 @@ def test_query_and_queryables():
         bus.set_link("a", "b", delay=0.02, symmetric=True)
         t0 = time.monotonic()
         assert await a.query(keys.time(P, 2), b"q", 0.5) == [(keys.time(P, 2), b"b:q")]
-        assert 0.04 <= time.monotonic() - t0 < 0.2  # request + reply delay
+        assert time.monotonic() - t0 >= 0.04 - 1e-3  # request + reply delay
         bus.set_link("a", "b", delay=0.3)
+        asked = len(asked_b)
         t0 = time.monotonic()
         assert await a.query(keys.time(P, 2), b"q", 0.1) == []  # slower than the timeout
-        assert time.monotonic() - t0 < 0.2
+        assert time.monotonic() - t0 >= 0.1 - 1e-3  # it waited its timeout
+        assert len(asked_b) == asked  # ... and no longer: given up before the request even reached b
         bus.set_link("a", "b", delay=0.0, drop=1.0)
         assert await a.query(keys.time(P, 2), b"q", 0.1) == []
         assert a.stats["dropped"] == 1

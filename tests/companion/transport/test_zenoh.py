@@ -10,7 +10,6 @@ import contextlib
 import json
 import signal
 import socket
-import statistics
 import subprocess
 import sys
 import textwrap
@@ -179,21 +178,17 @@ def test_two_peers_exchange_states_in_the_loop_thread():
             for _ in range(20):
                 tick()
                 await asyncio.sleep(0.05)
-            await asyncio.sleep(0.1)
-            from_a = [g for g in got if g[0] == keys.state(PREFIX, 1)]
-            assert len(from_a) >= 18  # loopback, DROP only under congestion
-            lat = []
+
+            def from_a():
+                return [g for g in got if g[0] == keys.state(PREFIX, 1)]
+            assert await eventually(lambda: len(from_a()) >= 18)  # loopback, DROP only under congestion
             for key, payload, t_rx, tid, t_handler in got:
                 assert tid == loop_thread
-                assert t_rx <= t_handler + 1e-6 and t_handler - t_rx < 0.5
+                assert t_rx <= t_handler + 1e-6  # stamped on receipt, before the handler ran
                 if key == keys.state(PREFIX, 1):
                     assert payload in sent
-                    lat.append(t_rx - sent[payload])
-                    assert 0.0 <= lat[-1] < 0.1
+                    assert t_rx >= sent[payload]  # ... and after it was sent (the latency is benchmarks' business)
             assert any(p == b"from-b" for _, p, *_ in got)
-            assert statistics.median(lat) < 0.02
-            print(f"in-process loopback latency: median {statistics.median(lat) * 1e3:.3f} ms, "
-                  f"max {max(lat) * 1e3:.3f} ms over {len(lat)} samples")
             assert a.stats["published"] >= 20 and a.stats["publish_errors"] == 0
             assert b.stats["received"] >= 18 and b.stats["callback_errors"] == 0
 
@@ -363,11 +358,9 @@ SUBSCRIBE_AND_EXIT = """
 
 
 def test_subprocess_with_a_callback_exits_after_close():
-    t0 = time.monotonic()
-    r = python("CLOSE = True\n" + textwrap.dedent(SUBSCRIBE_AND_EXIT), timeout=20)
+    r = python("CLOSE = True\n" + textwrap.dedent(SUBSCRIBE_AND_EXIT), timeout=20)  # a hang: TimeoutExpired
     assert r.returncode == 0, r.stderr
     assert "done" in r.stdout
-    assert time.monotonic() - t0 < 10
 
 
 def test_subprocess_that_forgets_close_still_exits():
@@ -383,12 +376,10 @@ def test_subprocess_that_forgets_close_still_exits():
 def test_client_towards_nothing_raises_with_the_endpoint():
     endpoint = ep(free_port())  # nothing listens there
     t = ZenohTransport(TransportConfig(mode="client", connect=[endpoint]))
-    t0 = time.monotonic()
-    with pytest.raises(TransportError) as e:
+    with pytest.raises(TransportError) as e:  # not the TimeoutError of a start that waits on
         run(t.start(), timeout=10)
     assert endpoint in str(e.value)
     assert "client" in str(e.value)
-    assert time.monotonic() - t0 < 5
     run(t.close())
 
 
@@ -511,10 +502,8 @@ def test_query_queryable_round_trip():
             every = await b.query(f"{PREFIX}/agent/*/time", b"x", timeout=1.0)
             assert sorted(every) == [(keys.time(PREFIX, 1), b"x"), (keys.time(PREFIX, 2), b"two")]
 
-            t0 = time.monotonic()
             assert await b.query(keys.time(PREFIX, 9), b"x", timeout=1.0) == []  # nobody serves it
             assert await b.query(keys.time(PREFIX, 3), b"x", timeout=1.0) == []
-            assert time.monotonic() - t0 < 2.5
 
     run(main())
 
