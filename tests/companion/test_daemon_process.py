@@ -320,7 +320,9 @@ def test_a_landed_agent_under_the_circle_is_no_obstacle_when_the_formation_start
 
 
 def test_the_ground_station_going_away_holds_the_flying_daemons_then_lands_them(swarm_of):
-    s = swarm_of(2, ground_timeout=1.0, ground_land_after=2.0)
+    # 2.5 heartbeats (1 Hz): a timeout of exactly one period held the swarm whenever this loaded test process sent
+    # one 50 ms late (a CI run: GroundLost in FORMATION, back in HOVER, and the formation never started again)
+    s = swarm_of(2, ground_timeout=2.5, ground_land_after=2.0)
     s.start()  # the harness's ground publishes the ground heartbeat from now on
     run(to_formation(s, lead=0.5))
     s.stop_ground()
@@ -329,6 +331,6 @@ def test_the_ground_station_going_away_holds_the_flying_daemons_then_lands_them(
         time.sleep(0.2)
     for i in (1, 2):
         log = _log(s, i)
-        assert "no ground heartbeat for 1.0 s" in log
+        assert "no ground heartbeat for 2.5 s" in log
         assert "FORMATION -> HOLD: GroundLost" in log or "HOVER -> HOLD: GroundLost" in log
         assert "HOLD -> FAILSAFE_LAND: HoldTimeout" in log and "FAILSAFE_LAND -> LANDED" in log
