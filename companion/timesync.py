@@ -262,15 +262,16 @@ class ClockSync:
                 self.stats["errors"] += 1
                 self.log.warning("time poll of agent %s failed: %r", p, task.exception())
 
-        due = time.monotonic()
+        loop = asyncio.get_running_loop()  # paced on the clock asyncio.sleep itself keeps
+        due = loop.time()
         try:
             while True:
                 for p in peers:
                     task = asyncio.ensure_future(self.poll(p))
                     pending.add(task)
                     task.add_done_callback(lambda t, p=p: done(p, t))
-                    due = max(due + gap, time.monotonic())  # late: go on from now, never a burst to catch up
-                    await asyncio.sleep(max(0.0, due - time.monotonic()))
+                    due = max(due + gap, loop.time())  # late: go on from now, never a burst to catch up
+                    await asyncio.sleep(max(0.0, due - loop.time()))
         finally:
             for task in list(pending):
                 task.cancel()

@@ -7,11 +7,10 @@ import logging
 import re
 import socket
 import time
-from types import SimpleNamespace
 
 import pytest
 
-from companion import keys, timesync, wire
+from companion import keys, wire
 from companion.config import TransportConfig
 from companion.timesync import ClockSync
 from companion.transport.memory import MemoryBus
@@ -260,14 +259,8 @@ def test_server_ignores_bad_requests():
     assert sync.stats["bad_requests"] == 2 and sync.stats["served"] == 1
 
 
-def on_the_virtual_clock(monkeypatch, vt: VirtualClock) -> None:
-    """ClockSync.run paces its polls by time.monotonic: make that the virtual clock too."""
-    monkeypatch.setattr(timesync, "time", SimpleNamespace(monotonic=vt.monotonic, time=vt.time))
-
-
-def test_run_polls_every_peer_until_cancelled(monkeypatch):
-    vt = VirtualClock()
-    on_the_virtual_clock(monkeypatch, vt)
+def test_run_polls_every_peer_until_cancelled():
+    vt = VirtualClock()  # ClockSync.run paces its polls on the loop's clock: the virtual one here
 
     async def main():
         bus = MemoryBus()
@@ -291,9 +284,8 @@ def test_run_polls_every_peer_until_cancelled(monkeypatch):
     vrun(vt, main())
 
 
-def test_run_spreads_the_polls_over_the_period_instead_of_a_burst(monkeypatch):
+def test_run_spreads_the_polls_over_the_period_instead_of_a_burst():
     vt = VirtualClock()
-    on_the_virtual_clock(monkeypatch, vt)
 
     async def main():
         bus = MemoryBus()
