@@ -10,8 +10,8 @@ of one core:
 * ``asyncio.sleep``: an asyncio loop sleeping one period at a time (the loop's timer, one wake-up);
 * ``Ticker``: companion.clock.Ticker, the daemon's own (the loop's timer to 2 ms before the tick, then
   time.sleep for the last 2 ms: two wake-ups, for sub-millisecond jitter);
-* ``Ticker + watchdog``: the same with companion.actions.Watchdog's thread polling beside it (it wakes
-  every safety.watchdog_timeout / 2 = 0.1 s) and kicked each tick, as in the daemon.
+* ``Ticker + watchdog``: the same with companion.actions.Watchdog's thread beside it, kicked each tick as
+  in the daemon (it sleeps until the last kick would be its timeout, 0.2 s, old).
 
 On a virtual machine each wake-up can cost far more than on bare metal (the hypervisor's timer and
 scheduling exits are charged to the process): that is the number this measures.

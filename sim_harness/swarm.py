@@ -21,6 +21,7 @@ changes nothing the agents hear.
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import os
 import re
@@ -117,14 +118,18 @@ def subset(cfg: SwarmConfig, n: int) -> SwarmConfig:
     return parse_config(data)
 
 
+def _enter_fifo(priority: int) -> None:
+    """In a child, before exec (preexec_fn): SCHED_FIFO ``priority``; every thread it makes inherits it."""
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+
+
 def check_realtime(priority: int) -> None:
     """ValueError naming the problem unless a child can be run at SCHED_FIFO ``priority`` here."""
     lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
     if not lo <= priority <= hi:
         raise ValueError(f"real-time priority {priority}: SCHED_FIFO priorities are {lo}..{hi}")
     try:
-        subprocess.run(["true"], check=True, timeout=10,
-                       preexec_fn=lambda: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority)))
+        subprocess.run(["true"], check=True, timeout=10, preexec_fn=functools.partial(_enter_fifo, priority))
     except (subprocess.SubprocessError, OSError) as exc:
         raise ValueError(f"cannot run the daemons at SCHED_FIFO {priority} here (needs root or CAP_SYS_NICE): "
                          f"{exc}") from None
@@ -225,12 +230,10 @@ class Swarm:
         extra = ["--profile", str(self.out / f"agent{i}.prof")] if self.profile else []
         p = subprocess.Popen([self.python, "-m", "companion.cli", "--id", str(i), "--config", str(self.config_path),
                               *extra], stdout=log, stderr=subprocess.STDOUT, env=self.env,
-                             preexec_fn=None if self.rt_priority is None else self._realtime)
+                             preexec_fn=None if self.rt_priority is None
+                             else functools.partial(_enter_fifo, self.rt_priority))
         self.agents[i] = p
         return p
-
-    def _realtime(self) -> None:  # in the child, before exec: every thread the daemon makes inherits it
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
 
     async def command(self, command: wire.Command, **kw) -> None:
         await send(self.load(), command, connect=self.connect(), **kw)
