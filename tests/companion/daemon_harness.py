@@ -36,6 +36,11 @@ def make_config(**safety):
     })
 
 
+def with_subscribe(cfg, subscribe: str):
+    """``cfg`` with ``transport.subscribe`` set (all / neighbours)."""
+    return cfg.model_copy(update={"transport": cfg.transport.model_copy(update={"subscribe": subscribe})})
+
+
 class Fleet:
     """N daemons + a ground transport on one MemoryBus, in the running loop."""
 

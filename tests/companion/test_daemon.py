@@ -12,7 +12,7 @@ import pytest
 from companion import keys, runtime, wire
 from companion.vehicle.base import AutopilotMode
 from companion.transport.memory import MemoryBus
-from tests.companion.daemon_harness import Fleet, make_config, sim_vehicle
+from tests.companion.daemon_harness import Fleet, make_config, sim_vehicle, with_subscribe
 
 
 
@@ -752,8 +752,7 @@ def test_a_daemon_that_never_heard_the_ground_flies_on_without_it():
 
 def test_subscribing_to_the_neighbours_only_decodes_only_the_schedules_in_neighbours():
     async def go():
-        cfg = make_config()
-        cfg = cfg.model_copy(update={"transport": cfg.transport.model_copy(update={"subscribe": "neighbours"})})
+        cfg = with_subscribe(make_config(), "neighbours")
         async with Fleet(cfg) as f:
             await f.formation()
             await asyncio.sleep(1.0)
@@ -767,8 +766,7 @@ def test_subscribing_to_the_neighbours_only_decodes_only_the_schedules_in_neighb
 
 def test_with_subscribe_neighbours_the_decode_counter_runs_at_the_in_degree_times_the_tick_rate():
     async def go():
-        cfg = make_config()
-        cfg = cfg.model_copy(update={"transport": cfg.transport.model_copy(update={"subscribe": "neighbours"})})
+        cfg = with_subscribe(make_config(), "neighbours")
         async with Fleet(cfg) as f:
             sent: dict[int, int] = {}  # STATEs each agent published, heard by the ground (it hears every one)
             f.ground.subscribe(keys.all_states(f.prefix),

@@ -32,10 +32,9 @@ def test_gc_pauses_hears_the_real_collector_until_removed():
 
 
 def _cfg(subscribe: str):
-    from tests.companion.daemon_harness import make_config
+    from tests.companion.daemon_harness import make_config, with_subscribe
 
-    cfg = make_config()
-    return cfg.model_copy(update={"transport": cfg.transport.model_copy(update={"subscribe": subscribe})})
+    return with_subscribe(make_config(), subscribe)
 
 
 def test_with_subscribe_all_an_agent_measures_every_other_agents_clock():
