@@ -753,6 +753,18 @@ def test_raw_offboard_position_and_velocity_control(raw):
     assert px4.landed and math.hypot(*px4.position_ned[:2]) < 0.5
 
 
+def fused_into_local_position(gcs, xyz, since: float) -> bool:
+    """LOCAL_POSITION_NED shows ``xyz`` after ``since`` and the next one still does. Not simply the first after
+    ``since``: one encoded just before the stand-in took the pose can arrive after it (a loaded CI run)."""
+    near = lambda m: (m.x, m.y, m.z) == pytest.approx(xyz, abs=1e-6)  # noqa: E731
+    first = gcs.wait("LOCAL_POSITION_NED", near, since=since)
+    if first is None:
+        return False
+    later = [m for t, m in gcs.since(since, "LOCAL_POSITION_NED")]
+    after = later[later.index(first) + 1:] or [gcs.wait("LOCAL_POSITION_NED", since=time.monotonic())]
+    return after[0] is not None and near(after[0])
+
+
 def test_raw_external_vision_counted_then_fused(raw):
     px4, gcs = raw()
     nan = math.nan
@@ -773,15 +785,13 @@ def test_raw_external_vision_counted_then_fused(raw):
     gcs.param_set("EKF2_EV_CTRL", 3, mavlink.MAV_PARAM_TYPE_INT32)  # horizontal + vertical position
     odom()
     t1 = time.monotonic()
-    lpn = gcs.wait("LOCAL_POSITION_NED", since=t1)
-    assert (lpn.x, lpn.y, lpn.z) == pytest.approx((2.0, 1.0, -0.3), abs=1e-6)
+    assert fused_into_local_position(gcs, (2.0, 1.0, -0.3), since=t1)
     sys_status = gcs.wait("SYS_STATUS", since=t1)
     assert sys_status.onboard_control_sensors_present & mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION
     gcs.mav.vision_position_estimate_send(0, 3.0, 4.0, -0.5, 0, 0, 0)
     assert wait_until(lambda: px4.vision_position_count == 1, 1.0)
     t2 = time.monotonic()
-    lpn = gcs.wait("LOCAL_POSITION_NED", since=t2)
-    assert (lpn.x, lpn.y, lpn.z) == pytest.approx((3.0, 4.0, -0.5), abs=1e-6)
+    assert fused_into_local_position(gcs, (3.0, 4.0, -0.5), since=t2)
     assert px4.position_ned == pytest.approx([0.0, 0.0, 0.0])  # the truth is unchanged
 
 
