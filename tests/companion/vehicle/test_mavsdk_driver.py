@@ -395,6 +395,8 @@ def test_flight_setpoints_watchdog_pilot_takeover_land_and_parameters_restored()
                     assert first.t >= t_call
                     firsts.append(first.t)
                 assert firsts == sorted(firsts)
+                # from the first call's setpoint on: the hold streamed before t0 can arrive after t0
+                window = [s for s in window if s.t >= firsts[0]]
                 idle = [s for s in window if s.t > firsts[-1]]  # the caller silent: the last call, re-sent
                 assert len(idle) >= 2
                 assert all(s.velocity[1] == pytest.approx(0.59, abs=1e-6) for s in idle)
