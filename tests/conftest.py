@@ -2,6 +2,8 @@ from pathlib import Path
 
 import pytest
 
+import companion  # noqa: F401  (before any test module loads numpy: it sets OpenBLAS to one thread)
+
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
 

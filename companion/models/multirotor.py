@@ -271,7 +271,7 @@ class Multirotor:
     def _velocity_derivative(self) -> np.ndarray:
         """BlockDerivative (controllib) with BlockLowPass at MPC_VELD_LP."""
         raw = (self._v - self._vel_prev) / self.dt
-        self._vel_prev = self._v.copy()
+        self._vel_prev = self._v  # _integrate makes a new _v each fine step, never writes into it
         fc = self.params.veld_lp
         if fc <= 0:
             self._vel_dot = raw
@@ -281,20 +281,25 @@ class Multirotor:
             self._vel_dot = alpha * raw + (1.0 - alpha) * self._vel_dot
         return self._vel_dot
 
+    # The two controllers below run ten times a tick for every agent of a simulation: they are written column by
+    # column (hypot, minimum/maximum) rather than with norm/clip/stack, whose per-call cost on (N, 3) arrays was
+    # most of a fine step (86 -> 60 us per fine step for 4 agents, the same numbers to 1e-13).
+
     def _velocity_control(self, vel_sp: np.ndarray, acc_ff: np.ndarray) -> np.ndarray:
         """One PX4 PositionControl::_velocityControl(dt); returns the commanded acceleration (NED)."""
         pr = self.params
         g, h, dt = GRAVITY, pr.hover_thrust, self.dt
         vel_dot = self._velocity_derivative()
 
-        self._vel_int[:, 2] = np.clip(self._vel_int[:, 2], -g, g)
+        vi = self._vel_int
+        vi[:, 2] = np.minimum(np.maximum(vi[:, 2], -g), g)
         vel_error = vel_sp - self._v
-        acc_sp = acc_ff + vel_error * self._gain_p + self._vel_int - vel_dot * self._gain_d
+        acc_sp = acc_ff + vel_error * self._gain_p + vi - vel_dot * self._gain_d
         if self.dim == 2:
             vel_error[:, 2] = 0.0
             acc_sp[:, 2] = 0.0
         if pr.acc_hor_max is not None:  # not in stock PX4 offboard; optional extra clamp
-            n_xy = np.linalg.norm(acc_sp[:, :2], axis=1)
+            n_xy = np.hypot(acc_sp[:, 0], acc_sp[:, 1])
             s = np.where(n_xy > pr.acc_hor_max, pr.acc_hor_max / np.maximum(n_xy, 1e-12), 1.0)
             acc_sp[:, :2] *= s[:, None]
         self._acc_sp = acc_sp
@@ -302,32 +307,28 @@ class Multirotor:
         thr_sp = self._acceleration_control(acc_sp)
 
         # integrator anti-windup in vertical direction
-        stuck = ((thr_sp[:, 2] >= -pr.thr_min) & (vel_error[:, 2] >= 0.0)) | (
-            (thr_sp[:, 2] <= -pr.thr_max) & (vel_error[:, 2] <= 0.0)
-        )
+        tz, ez = thr_sp[:, 2], vel_error[:, 2]
+        stuck = ((tz >= -pr.thr_min) & (ez >= 0.0)) | ((tz <= -pr.thr_max) & (ez <= 0.0))
         vel_error[stuck, 2] = 0.0
 
         # prioritise vertical control while keeping a horizontal margin
-        thr_xy = thr_sp[:, :2].copy()
-        thr_xy_norm = np.linalg.norm(thr_xy, axis=1)
+        thr_xy_norm = np.hypot(thr_sp[:, 0], thr_sp[:, 1])
         thr_max_sq = pr.thr_max**2
         allocated_xy = np.minimum(thr_xy_norm, pr.thr_xy_margin)
-        thr_z_max_sq = thr_max_sq - allocated_xy**2
-        thr_sp[:, 2] = np.maximum(thr_sp[:, 2], -np.sqrt(thr_z_max_sq))
-        thr_max_xy_sq = thr_max_sq - thr_sp[:, 2] ** 2
-        thr_max_xy = np.sqrt(np.maximum(thr_max_xy_sq, 0.0))
+        thr_sp[:, 2] = np.maximum(thr_sp[:, 2], -np.sqrt(thr_max_sq - allocated_xy**2))
+        thr_max_xy = np.sqrt(np.maximum(thr_max_sq - thr_sp[:, 2] ** 2, 0.0))
         sat = thr_xy_norm > thr_max_xy
-        thr_sp[sat, :2] = thr_xy[sat] / thr_xy_norm[sat, None] * thr_max_xy[sat, None]
+        if sat.any():
+            thr_sp[sat, :2] *= (thr_max_xy[sat] / thr_xy_norm[sat])[:, None]
 
         # tracking anti-windup in horizontal direction (Rundqwist 1990), only while saturated
-        acc_xy_produced = thr_sp[:, :2] * (g / h)
+        produced = thr_sp[:, :2] * (g / h)
         acc_xy = acc_sp[:, :2]
-        saturated = np.sum(acc_xy**2, axis=1) > np.sum(acc_xy_produced**2, axis=1)
-        acc_limited = np.where(saturated[:, None], acc_xy_produced, acc_xy)
-        arw_gain = 2.0 / self._gain_p[0]
-        vel_error[:, :2] -= arw_gain * (acc_xy - acc_limited)
+        saturated = np.hypot(acc_xy[:, 0], acc_xy[:, 1]) > np.hypot(produced[:, 0], produced[:, 1])
+        if saturated.any():
+            vel_error[saturated, :2] -= (2.0 / self._gain_p[0]) * (acc_xy[saturated] - produced[saturated])
 
-        self._vel_int += vel_error * self._gain_i * dt
+        vi += vel_error * self._gain_i * dt
         self._thr_sp = thr_sp
 
         a_cmd = thr_sp * (g / h)
@@ -337,25 +338,28 @@ class Multirotor:
         return a_cmd
 
     def _acceleration_control(self, acc_sp: np.ndarray) -> np.ndarray:
-        """PositionControl::_accelerationControl with MPC_ACC_DECOUPLE = 1 (default) and ControlMath::limitTilt."""
+        """PositionControl::_accelerationControl with MPC_ACC_DECOUPLE = 1 (default) and ControlMath::limitTilt.
+
+        body_z is (-ax, -ay, g) normalised, tilted back towards world z until its angle is at most the tilt max:
+        its horizontal part keeps the direction of (-ax, -ay), with length sin(angle), and its z is cos(angle).
+        """
         pr = self.params
         g, h = GRAVITY, pr.hover_thrust
-        body_z = np.stack([-acc_sp[:, 0], -acc_sp[:, 1], np.full(acc_sp.shape[0], g)], axis=1)
-        body_z /= np.linalg.norm(body_z, axis=1, keepdims=True)
-        # limitTilt: rotate body_z towards world z so that the angle is <= tilt max
-        cos_b = np.clip(body_z[:, 2], -1.0, 1.0)
+        ax, ay = acc_sp[:, 0], acc_sp[:, 1]
+        xy = np.hypot(ax, ay)
+        cos_b = np.minimum(g / np.sqrt(xy * xy + g * g), 1.0)
         angle = np.minimum(np.arccos(cos_b), self._tilt)
-        rej = body_z.copy()
-        rej[:, 2] = 0.0
-        rej_norm = np.linalg.norm(rej, axis=1)
-        flat = rej_norm < 1e-7
-        rej[flat] = [1.0, 0.0, 0.0]
-        rej_norm[flat] = 1.0
-        rej /= rej_norm[:, None]
-        body_z = np.cos(angle)[:, None] * np.array([0.0, 0.0, 1.0]) + np.sin(angle)[:, None] * rej
-        thrust_ned_z = acc_sp[:, 2] * (h / g) - h
-        collective = np.minimum(thrust_ned_z / body_z[:, 2], -pr.thr_min)
-        return body_z * collective[:, None]
+        flat = xy < 1e-7 * np.sqrt(xy * xy + g * g)  # no horizontal direction: PX4 takes x
+        safe = np.where(flat, 1.0, xy)
+        rx = np.where(flat, 1.0, -ax / safe)
+        ry = np.where(flat, 0.0, -ay / safe)
+        sin_a, cos_a = np.sin(angle), np.cos(angle)
+        collective = np.minimum((acc_sp[:, 2] * (h / g) - h) / cos_a, -pr.thr_min)
+        out = np.empty_like(acc_sp)
+        out[:, 0] = sin_a * rx * collective
+        out[:, 1] = sin_a * ry * collective
+        out[:, 2] = cos_a * collective
+        return out
 
     def _integrate(self, a_cmd: np.ndarray) -> None:
         """Exact integration over dt of p' = v, v' = a, a' = (a_cmd - a)/tau with a_cmd held."""

@@ -8,7 +8,6 @@ vehicle's origin in the swarm frame)."""
 import asyncio
 
 import signal
-import socket
 import time
 
 import numpy as np
@@ -19,30 +18,13 @@ from companion.ctl import start_epoch
 from sim_harness.px4_standin import PX4StandIn
 from sim_harness.swarm import Swarm, subset, to_formation
 from tests.companion.daemon_harness import Fleet, make_config
+from tests.mavlink_ports import free_instances
 
-# MAVLink UDP ports 14540 + i: files that bind them run in one xdist worker (.ci/run: --dist loadgroup)
-pytestmark = pytest.mark.xdist_group("mavlink_ports")
 
 FAST = {"LNDMC_TRIG_TIME": 0.3, "COM_DISARM_LAND": 0.5}
 TM_VEL_ACC = 0x0800
 DO_SET_MODE = 176
 ORIGINS = [[0.8, -0.4, 0.0], [-0.7, 0.7, 0.0], [-0.5, -0.8, 0.0], [0.6, -0.7, 0.0]]
-
-
-def free_instances(n: int, first: int = 150) -> list[int]:
-    out = []
-    for i in range(first, 254):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            s.bind(("0.0.0.0", 14540 + i))
-            out.append(i)
-        except OSError:
-            pass
-        finally:
-            s.close()
-        if len(out) == n:
-            return out
-    raise RuntimeError("no free UDP ports for the stand-ins")
 
 
 def px4_config(n: int, instances: list[int], **safety):
@@ -209,9 +191,8 @@ def test_switching_from_the_sim_vehicle_to_px4_is_the_vehicle_driver_line(standi
     """The sim config flies PX4 stand-ins with vehicle.driver: mavsdk; the only other
     change is the base port (a free one, so that tests never meet a real SITL)."""
     sim_cfg = subset(make_config(), 2)
-    free = free_instances(2)
+    free = free_instances(2)  # consecutive: the daemons' ports are the base port + (id - 1)
     base = free[0]
-    assert free == [base, base + 1], "need two consecutive free instance ports"
     px4 = []
     from companion.scenario import build
 

@@ -11,7 +11,6 @@ is driven from pymavlink). Every wait is bounded.
 from __future__ import annotations
 
 import asyncio
-import itertools
 import math
 import os
 import signal
@@ -45,40 +44,17 @@ from mavsdk.asyncio.plugins.offboard import (  # noqa: E402
 )
 from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa: E402
+from tests.mavlink_ports import free_instance  # noqa: E402
 
-# MAVLink UDP ports 14540 + i: files that bind them run in one xdist worker (.ci/run: --dist loadgroup)
-pytestmark = pytest.mark.xdist_group("mavlink_ports")
+
+# the test_mavsdk_* tests are one ordered flight on one module fixture: the file stays in one xdist worker
+pytestmark = pytest.mark.xdist_group("px4_standin_flight")
 
 ROOT = Path(__file__).resolve().parents[2]
 
 # --------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------
-
-_instance_counter = itertools.count(60 + (os.getpid() % 40) * 4)
-
-
-def _port_free(port: int) -> bool:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        s.bind(("0.0.0.0", port))
-        return True
-    except OSError:
-        return False
-    finally:
-        s.close()
-
-
-def free_instance() -> int:
-    """A SITL instance number whose GCS port 14540 + i is free (high numbers, away from real SITL)."""
-    for _ in range(200):
-        i = next(_instance_counter)
-        if i > 250:
-            continue
-        if _port_free(14540 + i):
-            return i
-    raise RuntimeError("no free instance / port found")
-
 
 def wait_until(pred, timeout: float, poll: float = 0.01) -> bool:
     end = time.monotonic() + timeout

@@ -15,8 +15,6 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from sim_harness.px4_standin import PX4StandIn  # noqa: E402
 
-# MAVLink UDP ports 14540 + i: files that bind them run in one xdist worker (.ci/run: --dist loadgroup)
-pytestmark = pytest.mark.xdist_group("mavlink_ports")
 
 HIL = mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
 HOME = (47.397742, 8.545594, 488.0)

@@ -12,8 +12,6 @@ from companion.config import load_config
 from sim_harness import sitl
 from sim_harness.cli import main as harness_main
 
-# MAVLink UDP ports 14540 + i: files that bind them run in one xdist worker (.ci/run: --dist loadgroup)
-pytestmark = pytest.mark.xdist_group("mavlink_ports")
 
 ROOT = Path(__file__).resolve().parents[2]
 SITL_EXAMPLE = ROOT / "examples" / "sitl4_mocap.yaml"

@@ -25,8 +25,6 @@ from companion.transport.zenoh_transport import ZenohTransport
 
 from .helpers import ROOT, RecordingTransport, ScriptedSource, config, free_port, swarm_dict, write_config
 
-# MAVLink UDP ports 14540 + i: files that bind them run in one xdist worker (.ci/run: --dist loadgroup)
-pytestmark = pytest.mark.xdist_group("mavlink_ports")
 
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
 

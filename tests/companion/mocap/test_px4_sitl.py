@@ -33,8 +33,6 @@ from sim_harness.px4_standin import PX4StandIn  # noqa: E402
 
 from .helpers import ROOT, RecordingTransport, config, free_port, swarm_dict, write_config  # noqa: E402
 
-# MAVLink UDP ports 14540 + i: files that bind them run in one xdist worker (.ci/run: --dist loadgroup)
-pytestmark = pytest.mark.xdist_group("mavlink_ports")
 
 S = math.sqrt(0.5)
 HOME = (47.397742, 8.545594, 488.0)

@@ -6,7 +6,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import socket
 import threading
 import time
 from pathlib import Path
@@ -28,9 +27,8 @@ from companion.vehicle.mavsdk_driver import (
     ned_quaternion_to_enu,
     quat_to_euler,
 )
+from tests.mavlink_ports import free_instance
 
-# MAVLink UDP ports 14540 + i: files that bind them run in one xdist worker (.ci/run: --dist loadgroup)
-pytestmark = pytest.mark.xdist_group("mavlink_ports")
 
 S = math.sqrt(0.5)
 DEG = math.pi / 180
@@ -240,20 +238,6 @@ TM_VEL_ACC = 0x0800  # set_position_velocity_acceleration_ned: only yaw rate ign
 TM_VEL = 0x09C7  # set_velocity_ned: x, y, z, ax, ay, az and yaw rate ignored
 
 
-def free_instance(first: int = 200) -> int:
-    """A SITL instance whose port 14540 + i nobody holds (high numbers, away from real SITL)."""
-    for i in range(first, 254):
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.bind(("0.0.0.0", 14540 + i))
-            return i
-        except OSError:
-            continue
-        finally:
-            sock.close()
-    raise RuntimeError("no free UDP port in 14740..14793")
-
-
 def run(coro, timeout: float = 40.0):
     return asyncio.run(asyncio.wait_for(coro, timeout))
 
@@ -301,7 +285,7 @@ async def airborne(v: MavsdkVehicle, px4) -> None:
 
 
 def test_connect_timeout_names_the_connection():
-    inst = free_instance(213)
+    inst = free_instance()
     v = vehicle(inst)  # nothing sends there
     try:
         with pytest.raises(VehicleError, match=f"udpin://0.0.0.0:{14540 + inst}"):
