@@ -37,8 +37,10 @@ class SwarmClock:
 class Ticker:
     """Sleeps until each tick of a SwarmClock; reports lateness and missed ticks."""
 
-    def __init__(self, clock: SwarmClock):
+    def __init__(self, clock: SwarmClock, sleep: Callable[[float], None] = time.sleep):
+        """sleep: the blocking sleep of the last SPIN before a tick (a virtual clock's own, in tests)."""
         self.clock = clock
+        self.sleep = sleep
         self.k = clock.k_now()
         self.missed = 0
 
@@ -59,6 +61,6 @@ class Ticker:
             await asyncio.sleep(delay - SPIN)
         remaining = target - self.clock.now()
         if remaining > 0:
-            time.sleep(remaining)
+            self.sleep(remaining)
         self.k = k
         return k, self.clock.now() - target

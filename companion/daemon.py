@@ -50,7 +50,8 @@ log = logging.getLogger("companion")
 
 class Daemon:
     def __init__(self, cfg: SwarmConfig, agent_id: int, *, transport=None, vehicle: Vehicle | None = None,
-                 mocap=None, recorder=None, notifier=None, clock=time.time, gather: float | None = None):
+                 mocap=None, recorder=None, notifier=None, clock=time.time, sleep=time.sleep,
+                 gather: float | None = None):
         if not 1 <= agent_id <= cfg.n:
             raise ValueError(f"--id {agent_id} is not one of the config's agents 1..{cfg.n}")
         self.cfg, self.id, self.i = cfg, agent_id, agent_id - 1
@@ -88,7 +89,7 @@ class Daemon:
         self.time_quality = TimeQualityMonitor(sf.clock_sync_check, sf.clock_offset_max)
         self.commands = Commands(cfg, self.ctrl, self.clock, self.clocks, self.time_quality, self.drops, self.post,
                                  self.event)
-        self.loop = TickLoop(self.clock, clock, notifier)
+        self.loop = TickLoop(self.clock, clock, notifier, sleep)
         self._arrived = asyncio.Event()
         self._pending: list[tuple[object, str]] = []  # (event, detail) raised outside the tick
         self.tasks: set[asyncio.Task] = set()

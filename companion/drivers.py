@@ -11,6 +11,7 @@ what the contract declares.
 
 from __future__ import annotations
 
+import time
 from typing import Callable
 
 import numpy as np
@@ -24,31 +25,32 @@ def agent_config(cfg: SwarmConfig, agent_id: int):
     return next(a for a in cfg.agents if a.id == agent_id)
 
 
-def _sim_vehicle(cfg: SwarmConfig, agent_id: int, home: np.ndarray) -> Vehicle:
+def _sim_vehicle(cfg: SwarmConfig, agent_id: int, home: np.ndarray, clock) -> Vehicle:
     from .vehicle.sim import SimVehicle
 
     # the ideal plant is exact under a zero-order hold, so it needs no finer step than T
     dt = cfg.T if cfg.vehicle.plant == "ideal" else 0.01
     return SimVehicle(plant=cfg.vehicle.plant, params=cfg.sim.realistic, T=cfg.T, dt=dt, home=home,
-                      seed=cfg.sim.seed + agent_id)
+                      seed=cfg.sim.seed + agent_id, clock=clock)
 
 
-def _mavsdk_vehicle(cfg: SwarmConfig, agent_id: int, home: np.ndarray) -> Vehicle:
+def _mavsdk_vehicle(cfg: SwarmConfig, agent_id: int, home: np.ndarray, clock) -> Vehicle:
     from .vehicle.mavsdk_driver import MavsdkVehicle
 
     return MavsdkVehicle(cfg.vehicle, agent_id, connection=agent_config(cfg, agent_id).vehicle.connection)
 
 
-#: vehicle.driver -> factory(cfg, agent id, home ENU position)
-VEHICLES: dict[str, Callable[[SwarmConfig, int, np.ndarray], Vehicle]] = {
+#: vehicle.driver -> factory(cfg, agent id, home ENU position, swarm clock)
+VEHICLES: dict[str, Callable[[SwarmConfig, int, np.ndarray, Callable[[], float]], Vehicle]] = {
     "sim": _sim_vehicle,
     "mavsdk": _mavsdk_vehicle,
 }
 
 
-def make_vehicle(cfg: SwarmConfig, agent_id: int, home: np.ndarray) -> Vehicle:
+def make_vehicle(cfg: SwarmConfig, agent_id: int, home: np.ndarray, clock: Callable[[], float] = time.time) -> Vehicle:
+    """clock: the swarm clock (``time.time``; the daemon's own, which tests may make virtual)."""
     name = agent_config(cfg, agent_id).vehicle.driver or cfg.vehicle.driver
-    return check_vehicle(VEHICLES[name](cfg, agent_id, home))
+    return check_vehicle(VEHICLES[name](cfg, agent_id, home, clock))
 
 
 def check_vehicle(vehicle) -> Vehicle:

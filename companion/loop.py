@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 
 from .clock import SwarmClock, Ticker
 
@@ -19,8 +20,8 @@ log = logging.getLogger("companion")
 
 
 class TickLoop:
-    def __init__(self, clock: SwarmClock, now, notifier=None):
-        self.clock, self.now, self.notifier = clock, now, notifier
+    def __init__(self, clock: SwarmClock, now, notifier=None, sleep=time.sleep):
+        self.clock, self.now, self.notifier, self.sleep = clock, now, notifier, sleep
         self.missed = 0
         self._ping_period = 1.0
         self._last_ping = 0.0
@@ -33,7 +34,7 @@ class TickLoop:
 
     async def run(self, tick, on_error, after, stop) -> None:
         """Until ``stop()``: ``await tick(k, late)``, then ``after()``; ``on_error(exc, detail)`` on a failure."""
-        ticker = Ticker(self.clock)
+        ticker = Ticker(self.clock, self.sleep)
         failed = False
         while not stop():
             try:

@@ -43,7 +43,7 @@ async def open_drivers(d) -> None:
     if d.vehicle is None:
         home = np.zeros(3)
         home[: d.dim] = d.sc.p0[d.i][: d.dim]
-        d.vehicle = drivers.make_vehicle(cfg, d.id, home)
+        d.vehicle = drivers.make_vehicle(cfg, d.id, home, d.now)
     if d.mocap is None:
         forward = None if cfg.vehicle.mocap_forward == "none" else d.vehicle.forward_mocap
         gap = 0.9 / cfg.vehicle.mocap_forward_hz  # at most mocap_forward_hz, with room for the poses' jitter

@@ -13,8 +13,8 @@ def paper_yaml() -> str:
     return (EXAMPLES / "paper_section4.yaml").read_text()
 
 
-#: Test files that start real processes, sockets, zenoh sessions, MAVSDK, or fly in-process fleets on the wall
-#: clock: the ``process`` tier. Every other test is ``unit`` (no IO, no waiting). ``sitl`` tests carry their own
+#: Test files that start real processes, sockets, zenoh sessions, MAVSDK, or fly in-process fleets (test_daemon.py's
+#: on virtual time, each daemon's watchdog still a real thread): the ``process`` tier. Every other test is ``unit`` (no IO, no waiting). ``sitl`` tests carry their own
 #: marker. ``pytest -m unit`` is the quick tier; .ci/run runs unit and process.
 PROCESS_FILES = {
     "test_bridge.py", "test_px4_sitl.py", "test_cli.py", "test_ctl.py", "test_daemon.py", "test_daemon_process.py",

@@ -13,7 +13,7 @@ bus's seeded RNG so runs are reproducible::
     await a.start(); await b.start()
 
 Delivery is always asynchronous (never inside ``publish``): handlers run in
-the receiving transport's event loop with ``receive_time = time.time()`` at
+the receiving transport's event loop with ``receive_time`` on the bus's clock (``time.time()``) at
 delivery. Queryable handlers run in the querier's loop after the request
 delay; the reply then takes the reverse link's delay (and may be dropped).
 """
@@ -74,9 +74,11 @@ _LOCAL = Link()
 class MemoryBus:
     """The shared medium. ``delay`` / ``drop``: defaults for every link between
     two different transports (a transport hears itself unimpaired unless
-    ``set_link(x, x, ...)``). ``seed`` seeds the drop RNG."""
+    ``set_link(x, x, ...)``). ``seed`` seeds the drop RNG. ``clock``: the swarm clock receive times are
+    stamped with (``time.time``; a virtual one in tests)."""
 
-    def __init__(self, *, delay: float = 0.0, drop: float = 0.0, seed: int = 0) -> None:
+    def __init__(self, *, delay: float = 0.0, drop: float = 0.0, seed: int = 0, clock=time.time) -> None:
+        self.clock = clock
         self.default = Link(delay, drop)
         self.rng = random.Random(seed)
         self._links: dict[tuple[str, str], Link] = {}
@@ -204,7 +206,7 @@ class MemoryTransport(Transport):
     def _deliver(self, key: str, data: bytes) -> None:
         if not self._open:
             return
-        t = time.time()
+        t = self.bus.clock()
         self.stats["received"] += 1
         for expr, handler in list(self._subs):
             if _intersects(expr, key):

@@ -41,19 +41,43 @@ def with_subscribe(cfg, subscribe: str):
     return cfg.model_copy(update={"transport": cfg.transport.model_copy(update={"subscribe": subscribe})})
 
 
+def loop_clock():
+    """The running loop's virtual clock (tests/companion/virtual_time.py), or None on a real loop."""
+    return getattr(asyncio.get_running_loop(), "vclock", None)
+
+
+def now() -> float:
+    """The swarm clock of code in the running loop: its virtual clock's time, or ``time.time()``."""
+    try:
+        vt = loop_clock()
+    except RuntimeError:  # no running loop
+        vt = None
+    return time.time() if vt is None else vt.time()
+
+
 class Fleet:
-    """N daemons + a ground transport on one MemoryBus, in the running loop."""
+    """N daemons + a ground transport on one MemoryBus, in the running loop.
+
+    On a virtual-time loop (``VirtualClock().run(...)``) the daemons, their sim vehicles, the bus and the
+    ground all run on its clock: a test of 30 s of flight takes what the CPU needs, and no wall-clock window
+    exists. ``now()`` is the fleet's swarm clock either way."""
 
     def __init__(self, cfg, ids=None, *, bus=None, vehicles=None, recorders=None, transports=None, ground=None):
-        """transports / ground: real transports to use instead of the memory bus."""
+        """transports / ground: real transports to use instead of the memory bus (real time only)."""
         self.cfg = cfg
+        vt = loop_clock()
+        self.now, sleep = (vt.time, vt.sleep) if vt is not None else (time.time, time.sleep)
         self.bus = bus or MemoryBus()
+        self.bus.clock = self.now
         self.ids = list(ids or range(1, cfg.n + 1))
         self.daemons = {}
         for i in self.ids:
             v = (vehicles or {}).get(i)
+            if v is not None and hasattr(v, "clock"):
+                v.clock = self.now  # a given sim vehicle flies on the fleet's clock too
             tr = (transports or {}).get(i) or self.bus.transport(f"agent{i}")
-            self.daemons[i] = Daemon(cfg, i, transport=tr, vehicle=v, recorder=(recorders or {}).get(i))
+            self.daemons[i] = Daemon(cfg, i, transport=tr, vehicle=v, recorder=(recorders or {}).get(i),
+                                     clock=self.now, sleep=sleep)
         self.ground = ground or self.bus.transport("ground")
         self.tasks = {}
         self.seq = wire.SeqCounter()
@@ -76,7 +100,7 @@ class Fleet:
 
     def cmd(self, command, sender=0, signer=None, **kw) -> None:
         """signer: a security.CommandSigner (security.enabled configs); default the ground's, if it has one."""
-        m = wire.Cmd(sender=sender, seq=self.seq.next(wire.Kind.CMD), send_time=time.time(), command=command, **kw)
+        m = wire.Cmd(sender=sender, seq=self.seq.next(wire.Kind.CMD), send_time=self.now(), command=command, **kw)
         signer = signer or self.signer
         self.ground.publish(keys.cmd(self.prefix), m.encode() if signer is None else signer.sign(m.encode()))
 
@@ -87,8 +111,9 @@ class Fleet:
         return {i: d.sm.phase.name for i, d in self.daemons.items()}
 
     async def until(self, cond, timeout: float, what: str = "") -> None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
+        loop = asyncio.get_running_loop()  # its clock: virtual on a virtual loop
+        end = loop.time() + timeout
+        while loop.time() < end:
             if cond():
                 return
             await asyncio.sleep(0.05)
@@ -103,10 +128,10 @@ class Fleet:
         await self.until_phase("HOVER", 10)
 
     async def start(self, lead: float = 0.5, payload: str = "") -> float:
-        epoch = start_epoch(self.cfg.T, lead, time.time())
+        epoch = start_epoch(self.cfg.T, lead, self.now())
         self.cmd(wire.Command.START, epoch=epoch, payload=payload)
         await self.until_phase("FORMATION", 5)
-        await asyncio.sleep(max(0.0, epoch - time.time()))
+        await asyncio.sleep(max(0.0, epoch - self.now()))
         return epoch
 
     async def formation(self, lead: float = 0.5) -> float:

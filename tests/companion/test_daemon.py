@@ -4,7 +4,6 @@ import asyncio
 import logging
 import math
 import re
-import time
 
 import numpy as np
 import pytest
@@ -12,12 +11,14 @@ import pytest
 from companion import keys, runtime, wire
 from companion.vehicle.base import AutopilotMode
 from companion.transport.memory import MemoryBus
-from tests.companion.daemon_harness import Fleet, make_config, sim_vehicle, with_subscribe
+from tests.companion.daemon_harness import Fleet, make_config, now, sim_vehicle, with_subscribe
+from tests.companion.virtual_time import VirtualClock
 
 
 
 def run(coro):
-    return asyncio.run(asyncio.wait_for(coro, 90))
+    """On virtual time: the fleet's clocks, sleeps and timeouts take no wall-clock time (daemon_harness.Fleet)."""
+    return VirtualClock().run(asyncio.wait_for(coro, 300))
 
 
 NAMES = ("agent1", "agent2", "agent3", "agent4", "ground")
@@ -43,7 +44,7 @@ def test_four_daemons_take_off_fly_the_formation_and_land():
             assert f.formation_error() < 0.1 * df0
             d1 = f.daemons[1]
             edges = d1.neighbours.edges(d1.clock.k_now() - 1, d1.ctrl.in_neighbours(d1.clock.k_now() - 1 - d1.ctrl.k0),
-                                        time.time())
+                                        now())
             assert edges and all(e.used for e in edges)
             f.cmd(wire.Command.LAND)
             await f.until(lambda: all(p in ("LANDED", "CONNECTED") for p in f.phases().values()), 10, "landed")
@@ -87,7 +88,7 @@ def test_edge_drops_above_tau_max_and_comes_back():
 
             def edge(why_ok=True):
                 k = d2.clock.k_now()
-                es = {e.j: e for e in d2.neighbours.edges(k, {1: 1.0}, time.time())}
+                es = {e.j: e for e in d2.neighbours.edges(k, {1: 1.0}, now())}
                 return es[1]
             assert edge().used
             bus.set_link("agent1", "agent2", delay=0.25)  # 5 samples > tau_max = 3
@@ -106,13 +107,13 @@ def test_a_lost_neighbour_on_the_ground_loses_its_edge_while_the_formation_goes_
             for i in (1, 2, 3):  # agent 4 stays on the ground (one last heard in the air holds the others)
                 f.cmd(wire.Command.TAKEOFF, target=i, arg=cfg.vehicle.takeoff_altitude)
             await f.until_phase("HOVER", 10, ids=[1, 2, 3])
-            epoch = time.time() + 0.5
+            epoch = now() + 0.5
             f.cmd(wire.Command.START, epoch=math.ceil(epoch / cfg.T) * cfg.T)
             await f.until_phase("FORMATION", 5, ids=[1, 2, 3])
             await asyncio.sleep(1.0)
             _silence(bus, "agent4")
             d1 = f.daemons[1]
-            await f.until(lambda: d1.neighbours.edges(d1.clock.k_now(), {4: 1.0}, time.time())[0].why == "stale",
+            await f.until(lambda: d1.neighbours.edges(d1.clock.k_now(), {4: 1.0}, now())[0].why == "stale",
                           3, "stale edge")
             await asyncio.sleep(0.5)
             assert [f.phases()[i] for i in (1, 2, 3)] == ["FORMATION"] * 3
@@ -120,16 +121,16 @@ def test_a_lost_neighbour_on_the_ground_loses_its_edge_while_the_formation_goes_
 
 
 def _bad_states():
-    good = wire.State(sender=2, seq=1, send_time=time.time(), k=10, meas_time=time.time(), dim=2,
+    good = wire.State(sender=2, seq=1, send_time=now(), k=10, meas_time=now(), dim=2,
                       position=(0.1, 0.2, 0.0), velocity=(0.0, 0.0, 0.0), mode=wire.FlightMode.FORMATION)
     raw = bytearray(good.encode())
     nan = bytearray(raw)
     nan[35:43] = np.float64(np.nan).tobytes()
     version = bytearray(raw)
     version[2] = 9
-    wrong_id = wire.State(sender=3, seq=1, send_time=time.time(), k=10, meas_time=time.time(), dim=2,
+    wrong_id = wire.State(sender=3, seq=1, send_time=now(), k=10, meas_time=now(), dim=2,
                           position=(0.1, 0.2, 0.0), velocity=(0.0, 0.0, 0.0)).encode()
-    future = wire.State(sender=2, seq=2, send_time=time.time() + 30, k=10, meas_time=time.time() + 30, dim=2,
+    future = wire.State(sender=2, seq=2, send_time=now() + 30, k=10, meas_time=now() + 30, dim=2,
                         position=(0.1, 0.2, 0.0), velocity=(0.0, 0.0, 0.0)).encode()
     return {"short": bytes(raw[:40]), "nonfinite": bytes(nan), "version": bytes(version),
             "id_mismatch": wrong_id, "future": future, "magic": b"garbage" * 12, "empty": b""}
@@ -228,7 +229,7 @@ def test_offboard_refused_stays_in_hover_with_the_reason():
         v = sim_vehicle(cfg, 1, refuse_offboard=True)
         async with Fleet(cfg, ids=[1], vehicles={1: v}) as f:
             await f.takeoff()
-            epoch = time.time() + 0.5
+            epoch = now() + 0.5
             f.cmd(wire.Command.START, epoch=math.ceil(epoch / cfg.T) * cfg.T)
             await f.until(lambda: f.daemons[1].sm.offboard_refusal is not None, 5, "refusal recorded")
             await f.until_phase("HOVER", 2)
@@ -301,7 +302,7 @@ def test_set_formation_blends_into_the_new_shape():
         cfg = make_config()
         async with Fleet(cfg) as f:
             await f.formation()
-            f.cmd(wire.Command.SET_FORMATION, epoch=time.time() + 0.2, payload="{type: polygon, radius: 1.5, rotation_rate: 0.5}")
+            f.cmd(wire.Command.SET_FORMATION, epoch=now() + 0.2, payload="{type: polygon, radius: 1.5, rotation_rate: 0.5}")
             await asyncio.sleep(5.0)
             d1 = f.daemons[1]
             kappa = d1.clock.k_now() - d1.ctrl.k0
@@ -330,7 +331,7 @@ def test_a_peer_clock_offset_is_measured_and_warned_about(caplog):
         bus = MemoryBus()
         f = Fleet(cfg, ids=[1, 2], bus=bus)
         f.daemons[2] = type(f.daemons[1])(cfg, 2, transport=bus.transport("agent2b"),
-                                          clock=lambda: time.time() + 0.03)
+                                          clock=lambda: now() + 0.03)
         async with f:
             await f.until(lambda: 2 in f.daemons[1].clocks.sync.offsets(), 6, "offset estimate")
             offset, delay, _ = f.daemons[1].clocks.sync.offsets()[2]
@@ -396,11 +397,11 @@ def test_zenoh_mocap_poses_in_optitrack_frame_become_the_enu_state():
             f.ground.subscribe(keys.state(f.prefix, 1), lambda k, p, t: heard.append(wire.decode(wire.Kind.STATE, p)))
             seq = wire.SeqCounter()
             for n in range(20):
-                now = time.time()
-                m = wire.Mocap(sender=1, seq=seq.next(wire.Kind.MOCAP), send_time=now, frame=wire.Frame.OPTITRACK_YUP,
-                               meas_time=now, position=(0.5, 1.5, -1.0), quaternion=(1.0, 0.0, 0.0, 0.0))
+                t = now()
+                m = wire.Mocap(sender=1, seq=seq.next(wire.Kind.MOCAP), send_time=t, frame=wire.Frame.OPTITRACK_YUP,
+                               meas_time=t, position=(0.5, 1.5, -1.0), quaternion=(1.0, 0.0, 0.0, 0.0))
                 f.ground.publish(keys.mocap(f.prefix, 1), m.encode())
-                forged = wire.Mocap(sender=2, seq=n, send_time=now, frame=wire.Frame.ENU, meas_time=now,
+                forged = wire.Mocap(sender=2, seq=n, send_time=t, frame=wire.Frame.ENU, meas_time=t,
                                     position=(9.0, 9.0, 9.0), quaternion=(1.0, 0.0, 0.0, 0.0))
                 f.ground.publish(keys.mocap(f.prefix, 1), forged.encode())
                 await asyncio.sleep(0.05)
@@ -609,14 +610,14 @@ def test_an_agent_whose_clock_is_off_the_swarms_refuses_start_and_the_others_tak
         bus = MemoryBus()
         f = Fleet(cfg, ids=[1, 2, 3], bus=bus)
         f.daemons[3] = type(f.daemons[1])(cfg, 3, transport=bus.transport("agent3b"),
-                                          clock=lambda: time.time() + 0.3)
+                                          clock=lambda: now() + 0.3)
         async with f:
             await f.until(lambda: len(f.daemons[3].clocks.sync.offsets()) == 2 and len(f.daemons[1].clocks.sync.offsets()) == 2,
                           8, "offset estimates")
             assert f.daemons[3].clocks.own_skew() == pytest.approx(0.3, abs=0.01)
             assert f.daemons[1].clocks.own_skew() is None  # one peer of two off: not this agent's clock
             await f.takeoff()
-            f.cmd(wire.Command.START, epoch=time.time() + 0.5)
+            f.cmd(wire.Command.START, epoch=now() + 0.5)
             await f.until_phase("FORMATION", 5, ids=[1, 2])
             await asyncio.sleep(0.5)
             assert f.phases()[3] == "HOVER"
@@ -702,7 +703,7 @@ def _heartbeat(f):
     """The ground heartbeat from the fleet's ground transport, 5 Hz (a task: cancel it to lose the ground)."""
     from companion.ground import GroundHeartbeat
 
-    return asyncio.ensure_future(GroundHeartbeat(f.ground, f.prefix, period=0.2).run())
+    return asyncio.ensure_future(GroundHeartbeat(f.ground, f.prefix, period=0.2, clock=f.now).run())
 
 
 def test_a_silent_ground_holds_every_agent_then_lands_it(caplog):
@@ -812,9 +813,9 @@ def test_mocap_poses_reach_the_autopilot_at_most_at_mocap_forward_hz_and_the_est
         v = Counting(plant="ideal", T=cfg.T, home=np.zeros(3))
         async with Fleet(cfg, ids=[1], vehicles={1: v}) as f:
             d = f.daemons[1]
-            t0 = time.time() - 1.0
+            t0 = now() - 1.0
             for n in range(100):  # one second of 100 Hz poses, in a burst: the rate is the poses' own clock
-                m = wire.Mocap(sender=1, seq=n, send_time=time.time(), frame=wire.Frame.ENU, meas_time=t0 + n * 0.01,
+                m = wire.Mocap(sender=1, seq=n, send_time=now(), frame=wire.Frame.ENU, meas_time=t0 + n * 0.01,
                                position=(0.0, 0.0, 0.1 + 0.001 * n), quaternion=(1.0, 0.0, 0.0, 0.0))
                 f.ground.publish(keys.mocap(f.prefix, 1), m.encode())
             await f.until(lambda: d.mocap.received == 100, 5, "every pose")

@@ -31,6 +31,10 @@ class VirtualClock:
 
     monotonic = time
 
+    def sleep(self, seconds: float) -> None:
+        """A blocking sleep on this clock (the Ticker's last 2 ms): the clock moves, no real time passes."""
+        self.now += max(0.0, float(seconds))
+
     def new_loop(self) -> asyncio.AbstractEventLoop:
         return _VirtualLoop(self)
 
@@ -56,8 +60,8 @@ class _Selector(selectors.DefaultSelector):
 
 class _VirtualLoop(asyncio.SelectorEventLoop):
     def __init__(self, clock: VirtualClock) -> None:
-        self._vclock = clock
+        self.vclock = clock  # code in the loop finds its clock here (daemon_harness.Fleet)
         super().__init__(selector=_Selector(clock))
 
     def time(self) -> float:
-        return self._vclock.now
+        return self.vclock.now
