@@ -7,7 +7,6 @@ import itertools
 import logging
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -18,7 +17,8 @@ from companion.config import InitialState, parse_config_text
 from companion.core.formation import sample
 from companion.ctl import plan_entry
 from tests.companion.core.test_assignment import spawn_line
-from tests.companion.daemon_harness import Fleet, make_config
+from tests.companion.daemon_harness import Fleet, make_config, now
+from tests.companion.virtual_time import VirtualClock
 from tests.conftest import EXAMPLES
 
 
@@ -36,7 +36,13 @@ def hovering(cfg) -> dict[int, np.ndarray]:
     return {a.id: np.array([*a.initial.p, 0.5]) for a in cfg.agents}
 
 
-def run(coro, timeout=90):
+def run(coro, timeout=300):
+    """On virtual time (daemon_harness.Fleet): no wall-clock time passes while the fleet flies."""
+    return VirtualClock().run(asyncio.wait_for(coro, timeout))
+
+
+def run_wall(coro, timeout=90):
+    """On the wall clock: real daemon processes and zenoh."""
     return asyncio.run(asyncio.wait_for(coro, timeout))
 
 
@@ -135,8 +141,8 @@ def test_daemons_given_an_assignment_fly_their_slots_without_crossing():
             assert plan.slots != (1, 2, 3, 4)
             await f.start(payload=plan.payload)
             closest = np.inf
-            end = time.time() + 8.0
-            while time.time() < end:
+            end = now() + 8.0
+            while now() < end:
                 closest = min(closest, min_pair_distance(f))
                 await asyncio.sleep(0.02)
             assert set(f.phases().values()) == {"FORMATION"}  # no separation hold
@@ -167,9 +173,9 @@ def test_a_start_with_a_bad_assignment_is_rejected_with_a_clear_log_line(caplog)
         cfg = line_config("none")
         async with Fleet(cfg, ids=[1]) as f:
             await f.takeoff()
-            f.cmd(wire.Command.START, epoch=time.time() + 1.0, payload="assign=2,1,3")  # three slots, four agents
-            bad = (wire.HEADER.pack(wire.MAGIC, wire.VERSION, int(wire.Kind.CMD), 0, 99, time.time())
-                   + wire.CMD_BODY.pack(int(wire.Command.START), 0, time.time() + 1.0, 0.0, 14) + b"assign=1,1,3,4")
+            f.cmd(wire.Command.START, epoch=now() + 1.0, payload="assign=2,1,3")  # three slots, four agents
+            bad = (wire.HEADER.pack(wire.MAGIC, wire.VERSION, int(wire.Kind.CMD), 0, 99, now())
+                   + wire.CMD_BODY.pack(int(wire.Command.START), 0, now() + 1.0, 0.0, 14) + b"assign=1,1,3,4")
             f.ground.publish(keys.cmd(f.prefix), bad)
             await asyncio.sleep(0.5)
             d = f.daemons[1]
@@ -202,13 +208,13 @@ def test_ctl_start_refuses_a_crossing_entry_and_starts_the_assigned_one(tmp_path
             await swarm.wait_for(lambda v: len(v.states) == 4, 60)
             await swarm.command(wire.Command.TAKEOFF, arg=0.5)
             await swarm.wait_for(in_mode(F.HOVER), 60)
-        run(hover(), 120)
+        run_wall(hover(), 120)
         r = ctl_start(swarm.config_path)
         assert r.returncode == 1, r.stdout + r.stderr
         assert "start refused: flying straight in from where they hover to their slots, agents 1 and 3 come " \
                "within 0.0" in r.stderr and "safety.min_separation = 0.3 m" in r.stderr
         assert "formation.assign: auto" in r.stderr and "Traceback" not in r.stderr
-        run(swarm.wait_for(in_mode(F.HOVER), 10))  # nothing was sent: still hovering
+        run_wall(swarm.wait_for(in_mode(F.HOVER), 10))  # nothing was sent: still hovering
         assert not any("ground: start" in (swarm.out / f"agent{i}.log").read_text() for i in (1, 2, 3, 4))
 
         auto = yaml.safe_load(swarm.config_path.read_text())
@@ -218,7 +224,7 @@ def test_ctl_start_refuses_a_crossing_entry_and_starts_the_assigned_one(tmp_path
         r = ctl_start(auto_path)
         assert r.returncode == 0, r.stdout + r.stderr
         assert "slots 1->3, 2->4, 3->2, 4->1; entry clearance 0.89 m" in r.stdout
-        run(swarm.wait_for(in_mode(F.FORMATION), 30))
+        run_wall(swarm.wait_for(in_mode(F.FORMATION), 30))
         logs = [(swarm.out / f"agent{i}.log").read_text() for i in (1, 2, 3, 4)]
         assert all(f"slot {s} (assign=3,4,2,1)" in log for s, log in zip((3, 4, 2, 1), logs))
     finally:
@@ -264,8 +270,8 @@ def test_daemons_with_an_entry_start_where_they_hover_and_end_on_their_slots():
             for i, d in f.daemons.items():  # h(0) of each agent's slot is where it hovered: no step at the epoch
                 assert np.linalg.norm(h0[d.ctrl.slot] - at_start[i]) < 0.02
             closest = np.inf
-            end = time.time() + 6.0
-            while time.time() < end:
+            end = now() + 6.0
+            while now() < end:
                 closest = min(closest, min_pair_distance(f))
                 await asyncio.sleep(0.02)
             assert set(f.phases().values()) == {"FORMATION"}
@@ -280,7 +286,7 @@ def test_a_start_whose_hover_positions_do_not_fit_the_swarm_is_rejected():
         cfg = entry_config()
         async with Fleet(cfg, ids=[1]) as f:
             await f.takeoff()
-            f.cmd(wire.Command.START, epoch=time.time() + 1.0, payload="from=0,0/1,1")  # two positions, four agents
+            f.cmd(wire.Command.START, epoch=now() + 1.0, payload="from=0,0/1,1")  # two positions, four agents
             await asyncio.sleep(0.5)
             assert f.phases()[1] == "HOVER" and f.daemons[1].drops.get("bad_entry") == 1
     run(go())
