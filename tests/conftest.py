@@ -31,3 +31,6 @@ def pytest_collection_modifyitems(config, items):
         if item.get_closest_marker("sitl") is not None:
             continue
         item.add_marker(pytest.mark.process if item.path.name in PROCESS_FILES else pytest.mark.unit)
+    # the slow ones first (a stable sort: the rest keep their order): the workers start the longest tests at
+    # once instead of finding one at the end, when the others have nothing left to run
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

@@ -57,6 +57,7 @@ def test_two_daemons_exchange_states_over_zenoh(swarm_of):
     run(go())
 
 
+@pytest.mark.slow
 def test_four_daemons_fly_the_mission_over_zenoh_and_leave_records(swarm_of):
     s = swarm_of(4)
     s.start()
@@ -106,6 +107,7 @@ class NotifyListener:
         return "\n".join(self.got)
 
 
+@pytest.mark.slow
 def test_sigterm_in_formation_lands_then_exits_0_and_tells_systemd(swarm_of, tmp_path):
     listener = NotifyListener(tmp_path / "notify.sock")
     s = swarm_of(1)
@@ -125,6 +127,7 @@ def test_sigterm_in_formation_lands_then_exits_0_and_tells_systemd(swarm_of, tmp
     assert "STATUS=FORMATION" in msgs
 
 
+@pytest.mark.slow
 def test_mocap_stopping_in_a_running_daemon_holds_then_lands(swarm_of):
     s = swarm_of(1)
     s.start()
@@ -171,6 +174,7 @@ def test_daemon_with_an_unknown_id_exits_2(tmp_path):
 
 
 
+@pytest.mark.slow
 def test_ctl_status_and_monitor_show_the_running_swarm(swarm_of):
     import subprocess
     import sys
@@ -201,6 +205,7 @@ def test_ctl_status_exits_1_when_agents_are_missing(swarm_of):
     assert r.returncode == 1 and "1/2 agents heard" in r.stdout and "not heard" in r.stdout
 
 
+@pytest.mark.slow
 def test_companion_plot_draws_the_papers_figures_from_records(swarm_of, tmp_path):
     import subprocess
     import sys
@@ -257,6 +262,7 @@ def _closest(tracks, a: int, b: int, since_k: int, modes_a=None, modes_b=None) -
 _AIRBORNE = ("TAKEOFF", "HOVER", "FORMATION", "HOLD", "LANDING", "FAILSAFE_LAND", "STANDDOWN")
 
 
+@pytest.mark.slow
 def test_an_agent_whose_loop_stalls_into_hold_makes_the_others_hover_without_separation_or_landing(swarm_of):
     # neighbour_timeout well above the 1 s stall: the others hear agent 1 report HOLD (with 0.5 s they hear it
     # fall silent first, which holds them the same way: test_daemon's silent-agent test)
@@ -288,6 +294,7 @@ def test_an_agent_whose_loop_stalls_into_hold_makes_the_others_hover_without_sep
     assert closest > 4 * s.cfg.safety.min_separation  # measured 1.2 m; 0.14 m before issue 8 was fixed
 
 
+@pytest.mark.slow
 def test_a_landed_agent_under_the_circle_is_no_obstacle_when_the_formation_starts_again(swarm_of):
     s = swarm_of(4)
     s.start()
@@ -319,6 +326,7 @@ def test_a_landed_agent_under_the_circle_is_no_obstacle_when_the_formation_start
     assert overflown < s.cfg.safety.min_separation  # they did fly over it, 0.5 m up
 
 
+@pytest.mark.slow
 def test_the_ground_station_going_away_holds_the_flying_daemons_then_lands_them(swarm_of):
     # 2.5 heartbeats (1 Hz): a timeout of exactly one period held the swarm whenever this loaded test process sent
     # one 50 ms late (a CI run: GroundLost in FORMATION, back in HOVER, and the formation never started again)

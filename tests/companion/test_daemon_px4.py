@@ -57,6 +57,7 @@ def run(coro, timeout=120):
     return asyncio.run(asyncio.wait_for(coro, timeout))
 
 
+@pytest.mark.slow
 def test_two_px4_standins_fly_the_formation_and_land(standins):
     inst, px4 = standins(2)
     cfg = px4_config(2, inst)
@@ -144,6 +145,7 @@ def test_offboard_refused_by_px4_keeps_the_daemon_in_hover(standins):
     run(go())
 
 
+@pytest.mark.slow
 def test_a_daemon_killed_with_sigkill_is_caught_by_px4s_offboard_loss_failsafe(standins, tmp_path):
     inst, (px4,) = standins(1)
     swarm = Swarm(px4_config(1, inst), tmp_path / "swarm", keep_vehicles=True)
@@ -187,6 +189,7 @@ def test_after_a_lost_link_px4_in_a_pilot_mode_is_left_alone(standins):
     run(go())
 
 
+@pytest.mark.slow
 def test_switching_from_the_sim_vehicle_to_px4_is_the_vehicle_driver_line(standins):
     """The sim config flies PX4 stand-ins with vehicle.driver: mavsdk; the only other
     change is the base port (a free one, so that tests never meet a real SITL)."""

@@ -191,6 +191,7 @@ def test_a_start_with_a_bad_assignment_is_rejected_with_a_clear_log_line(caplog)
 # ------------------------------------------------------------------ ctl start (real processes, real zenoh)
 
 
+@pytest.mark.slow
 def test_ctl_start_refuses_a_crossing_entry_and_starts_the_assigned_one(tmp_path):
     from sim_harness.swarm import Swarm, in_mode
 

@@ -224,6 +224,7 @@ def check_flight(out: dict, want_errno: int) -> None:
     assert r.truncated and len(r.ticks) > 10
 
 
+@pytest.mark.slow
 def test_a_file_size_limit_in_flight_stops_the_record_and_the_formation_flies_on_and_lands(tmp_path):
     """No mount needed: RLIMIT_FSIZE in a subprocess (CPython ignores SIGXFSZ, so a write past it is EFBIG)."""
     script = FLY + textwrap.dedent(f'''

@@ -51,6 +51,7 @@ def test_bench_swarm_config_passes_the_daemons_check(subscribe):
     assert math.isclose(bench_swarm.polygon_radius(32) * 2 * math.sin(math.pi / 32), bench_swarm.SPACING)
 
 
+@pytest.mark.slow
 @pytest.mark.process  # real routers and worker processes (tests/conftest.py's PROCESS_FILES lists files)
 def test_bench_mesh_delivers_every_in_neighbour_across_two_routers(tmp_path):
     r = bench_mesh.run_mesh(agents=6, routers=2, duration=3.0, processes=2, workdir=tmp_path)

@@ -14,6 +14,7 @@ from sim_harness import fault_matrix
 
 
 
+@pytest.mark.slow
 def test_the_faults_command_writes_a_passing_row_and_a_figure_per_case(tmp_path):
     out = tmp_path / "faults"
     p = subprocess.run([sys.executable, "-m", "sim_harness.cli", "faults", "--out", str(out),

@@ -2,10 +2,13 @@
 
 import json
 
+import pytest
+
 from sim_harness.cli import main
 from sim_harness.paper_flights import PAPER, table
 
 
+@pytest.mark.slow
 def test_paper_flights_writes_our_numbers_beside_the_papers(tmp_path):
     out = tmp_path / "flights"
     code = main(["paper-flights", "--out", str(out), "--duration", "2", "--no-figures"])

@@ -83,6 +83,7 @@ def fly_through_a_router_kill(swarm: Swarm, victim: int, sig=signal.SIGKILL, bef
 
 # a hung router (SIGSTOP: its links stay open and forward nothing) is the harder case; a killed one is
 # `sim-harness faults --case router_failover`
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGSTOP], ids=["hung"])
 def test_losing_a_router_leaves_peer_daemons_hearing_each_other(two_router_swarm, sig):
     s = two_router_swarm()

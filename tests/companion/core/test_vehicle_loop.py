@@ -131,6 +131,7 @@ def _tail(df, sc):
     return df[-int(10 / sc.T):]
 
 
+@pytest.mark.slow
 def test_stability_verdict_agrees_with_the_realistic_simulation_on_20_random_cases(paper):
     rng = np.random.default_rng(2024)
     rows = []

@@ -331,6 +331,7 @@ def test_connect_telemetry_preflight_and_no_parameter_written():
     run(go())
 
 
+@pytest.mark.slow
 @needs_standin
 def test_flight_setpoints_watchdog_pilot_takeover_land_and_parameters_restored():
     async def go():
