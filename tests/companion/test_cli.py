@@ -1,6 +1,13 @@
-"""The companion command as a user runs it: real processes, real files, exit codes."""
+"""The companion command as a user runs it: real files, exit codes, its output.
 
+``run`` calls the command's ``main`` in this process (the same argv, exit code, stdout and stderr, without
+a Python start-up per case); what only a real process shows (no traceback from ``python -m companion.cli``,
+a closed pipe, signals, a profile at exit) has its own tests with ``run_process``."""
+
+import contextlib
+import io
 import json
+import os
 import subprocess
 import sys
 
@@ -12,6 +19,25 @@ PAPER = str(EXAMPLES / "paper_section4.yaml")
 
 
 def run(*args, cwd=None):
+    """``companion ARGS`` in this process: a CompletedProcess with its exit code, stdout and stderr."""
+    from companion.cli import main
+
+    out, err, here = io.StringIO(), io.StringIO(), os.getcwd()
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main(list(args))
+            except SystemExit as exc:  # argparse: a usage error (2) or --help (0)
+                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        os.chdir(here)
+    return subprocess.CompletedProcess(["companion", *args], code, out.getvalue(), err.getvalue())
+
+
+def run_process(*args, cwd=None):
+    """``python -m companion.cli ARGS`` as a real process."""
     return subprocess.run([sys.executable, "-m", "companion.cli", *args], capture_output=True, text=True, cwd=cwd,
                           timeout=120)
 
@@ -88,7 +114,7 @@ def test_check_fails_the_literal_circle_on_feasibility(tmp_path, paper_yaml):
 
 @pytest.mark.parametrize("args", [("check", "--config", "missing.yaml"), ("config", "check", "missing.yaml")])
 def test_missing_config_exits_2_without_traceback(tmp_path, args):
-    r = run(*args, cwd=tmp_path)
+    r = run_process(*args, cwd=tmp_path)
     assert r.returncode == 2 and "no such file" in r.stderr and "Traceback" not in r.stderr
 
 
@@ -100,7 +126,7 @@ def test_bad_config_prints_one_error_line(tmp_path, paper_yaml):
 
 
 def test_no_command_prints_help_and_exits_2():
-    r = run()
+    r = run_process()
     assert r.returncode == 2 and "usage" in r.stderr
 
 
@@ -351,7 +377,7 @@ def test_the_daemon_refuses_a_cross_field_config_error_with_its_line_and_exit_2(
 
 
 def test_the_real_daemon_process_refuses_a_failing_config_without_a_traceback(tmp_path, paper_yaml):
-    r = run("--id", "2", "--config", write(tmp_path, paper_yaml.replace("k12: -1.0", "k12: 1.0")))
+    r = run_process("--id", "2", "--config", write(tmp_path, paper_yaml.replace("k12: -1.0", "k12: 1.0")))
     assert r.returncode == 2, r.stderr
     assert "refusing to fly: the closed loop is unstable" in r.stderr and "Traceback" not in r.stderr
     assert r.stdout == ""
