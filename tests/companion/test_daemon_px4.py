@@ -135,12 +135,13 @@ def test_offboard_refused_by_px4_keeps_the_daemon_in_hover(standins):
         async with Fleet(px4_config(1, inst)) as f:
             await f.until(lambda: f.daemons[1].vehicle.state().connected, 15, "connected")
             await f.takeoff()
-            for _ in range(4):
-                px4.refuse_next(DO_SET_MODE)
+            px4.refuse_next(DO_SET_MODE)  # the one OFFBOARD attempt (offboard_retries 0); the hold after it is not
             f.cmd(wire.Command.START, epoch=start_epoch(f.cfg.T, 0.5, time.time()))
             await f.until(lambda: f.daemons[1].sm.offboard_refusal is not None, 10, "refusal")
             await f.until_phase("HOVER", 3)
             assert "refused" in str(f.daemons[1].sm.offboard_refusal)
+            await asyncio.sleep(1.0)  # and it stays there, on PX4's own hold
+            assert f.phases()[1] == "HOVER"
             assert px4.mode != "OFFBOARD" and px4.armed
     run(go())
 
