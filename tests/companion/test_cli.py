@@ -441,14 +441,28 @@ def test_the_daemon_with_profile_writes_a_profile_of_its_ticks_at_exit(tmp_path,
     cfg = tmp_path / "swarm.yaml"
     cfg.write_text(paper_yaml)  # its records go to tmp_path (the working directory)
     prof = tmp_path / "agent1.prof"
+    import threading
+
     p = subprocess.Popen([sys.executable, "-m", "companion.cli", "--id", "1", "--config", str(cfg), "--profile",
                           str(prof)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
-    time.sleep(4.0)  # start-up and a few dozen ticks on the sim vehicle (no router: nobody else is heard)
+    lines, up = [], threading.Event()
+
+    def read() -> None:
+        for line in p.stderr:
+            lines.append(line)
+            if "BOOT -> CONNECTED" in line:  # its loop runs, and SIGTERM is its own to handle
+                up.set()
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    assert up.wait(60), "".join(lines)
+    time.sleep(1.0)  # a few dozen ticks on the sim vehicle (no router: nobody else is heard)
     p.send_signal(signal.SIGTERM)
     time.sleep(0.5)
     p.send_signal(signal.SIGTERM)  # on the ground a second one exits at once
-    _, err = p.communicate(timeout=30)
+    p.wait(timeout=30)
+    reader.join(10)
+    err = "".join(lines)
     assert p.returncode == 0, err
     assert "Traceback" not in err and f"profile of agent 1 written to {prof}" in err
     calls = {fn: st[1] for (path, _, fn), st in pstats.Stats(str(prof)).stats.items() if path.endswith("daemon.py")}
-    assert calls.get("tick", 0) > 0  # its ticks (at 20 Hz: how many fit in the 4 s is the machine's start-up's)
+    assert calls.get("tick", 0) > 0  # its ticks

@@ -18,7 +18,7 @@ from companion.ctl import start_epoch
 from sim_harness.px4_standin import PX4StandIn
 from sim_harness.swarm import Swarm, subset, to_formation
 from tests.companion.daemon_harness import Fleet, make_config
-from tests.mavlink_ports import free_instances
+from tests.ports import free_instances
 
 
 FAST = {"LNDMC_TRIG_TIME": 0.3, "COM_DISARM_LAND": 0.5}

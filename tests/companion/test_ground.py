@@ -1,7 +1,6 @@
 """The ground heartbeat (companion.ground): what it sends, how often, and from its own thread over real zenoh."""
 
 import asyncio
-import socket
 import time
 
 from companion import keys, wire
@@ -9,6 +8,7 @@ from companion.config import TransportConfig
 from companion.ground import GroundHeartbeat, HeartbeatThread, heartbeat
 from companion.transport.memory import MemoryBus
 from companion.transport.zenoh_transport import ZenohTransport
+from tests.ports import free_port
 
 
 def run(coro, timeout: float = 20.0):
@@ -84,14 +84,8 @@ def test_the_heartbeat_context_publishes_only_while_the_block_runs():
     assert during >= 3 and after == during and disabled == after
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_the_heartbeat_thread_publishes_over_zenoh_until_stopped():
-    port = _free_port()
+    port = free_port()
     listener = ZenohTransport(TransportConfig(mode="peer", listen=[f"tcp/127.0.0.1:{port}"]))
     thread = HeartbeatThread(ZenohTransport(TransportConfig(mode="peer", connect=[f"tcp/127.0.0.1:{port}"],
                                                             listen=["tcp/127.0.0.1:0"])), "lab", period=0.1)

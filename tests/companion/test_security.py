@@ -6,7 +6,6 @@ import asyncio
 import contextlib
 import json
 import os
-import socket
 import stat
 import time
 
@@ -18,14 +17,9 @@ from companion.config import ConfigError, parse_config_text
 from companion.transport.base import TransportError
 from companion.transport.zenoh_transport import for_swarm
 from tests.conftest import EXAMPLES
+from tests.ports import free_port
 
 PREFIX = "sec"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def run(coro, timeout: float = 30.0):

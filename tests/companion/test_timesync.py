@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import re
-import socket
 import time
 
 import pytest
@@ -16,6 +15,7 @@ from companion.timesync import ClockSync
 from companion.transport.memory import MemoryBus
 from companion.transport.zenoh_transport import ZenohTransport
 from tests.companion.virtual_time import VirtualClock
+from tests.ports import free_port
 
 P = "tsync"
 
@@ -25,12 +25,6 @@ def run(coro, timeout: float = 15.0):
         return await asyncio.wait_for(coro, timeout)
 
     return asyncio.run(bounded())
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 async def zenoh_pair():

@@ -44,7 +44,7 @@ from mavsdk.asyncio.plugins.offboard import (  # noqa: E402
 )
 from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa: E402
-from tests.mavlink_ports import free_instance  # noqa: E402
+from tests.ports import free_instance  # noqa: E402
 
 
 # the test_mavsdk_* tests are one ordered flight on one module fixture: the file stays in one xdist worker

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from pathlib import Path
@@ -11,14 +10,9 @@ import yaml
 
 from companion.config import parse_config_text
 from companion.mocap.bridge import Body, Sink, Source
+from tests.ports import free_port
 
 ROOT = Path(__file__).resolve().parents[3]
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def swarm_dict(bridge: dict, *, agents=None, frame: str = "enu", listen_port: int | None = None) -> dict:

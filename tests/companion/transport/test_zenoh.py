@@ -23,15 +23,10 @@ from companion import keys
 from companion.config import TransportConfig
 from companion.transport.base import TransportError
 from companion.transport.zenoh_transport import ZenohTransport, build_config
+from tests.ports import free_port
 
 ROOT = Path(__file__).resolve().parents[3]
 PREFIX = "ztest"
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def ep(port: int) -> str:

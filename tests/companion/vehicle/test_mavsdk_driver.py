@@ -27,7 +27,7 @@ from companion.vehicle.mavsdk_driver import (
     ned_quaternion_to_enu,
     quat_to_euler,
 )
-from tests.mavlink_ports import free_instance
+from tests.ports import free_instance
 
 
 S = math.sqrt(0.5)
