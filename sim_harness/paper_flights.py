@@ -36,7 +36,7 @@ from companion.record import Record, read_record
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
-#: What the paper reports for its flights (Section 5.3; /work/shared/paper_scenario.md).
+#: What the paper reports for its flights (its Section 5.3).
 PAPER = {
     "exp1": {"Df": "oscillates around 0.4", "Df_value": 0.4, "settle_s": 5.0, "velocity_amplitude": 0.5,
              "input_amplitude": 0.8, "delays": "none added (switching topology only)"},
