@@ -63,11 +63,13 @@ def config_warnings(cfg) -> list[str]:
     return [drift] if drift else []
 
 
-def check_report(cfg, plant=None) -> tuple[dict, list[str], bool]:
+def check_report(cfg, plant=None, *, brief: bool = False) -> tuple[dict, list[str], bool]:
     """Run the stability check for a config: (json-able dict, text lines, passed).
 
     ``plant``: (MultirotorParams, label), from plantcheck.load_plant, to also decide stability with that
-    vehicle model inside the loop."""
+    vehicle model inside the loop. ``brief``: only what decides ``passed`` (the daemon's start-up check), without
+    the arbitrary-switching bounds and Algorithm 1's suggestion, which only inform the report: 0.69 -> 0.03 s
+    for the paper's swarm on this machine, several times that on a Pi."""
     from .core.formation import max_feasibility_defect
     from .core.stability import check, jsr_verdict
     from .scenario import build
@@ -75,7 +77,8 @@ def check_report(cfg, plant=None) -> tuple[dict, list[str], bool]:
     sc = build(cfg)
     horizon = max(sc.schedule.period, int(round(cfg.sim.duration / sc.T)))
     defect = max_feasibility_defect(sc.formation, sc.T, horizon, exact=sc.exact)
-    r = check(sc.schedule, sc.tau, sc.tau_max, sc.gains, sc.T, defect)
+    r = check(sc.schedule, sc.tau, sc.tau_max, sc.gains, sc.T, defect, jsr_max_len=0 if brief else 6,
+              suggest=not brief)
     g = sc.gains
     lines = [f"swarm {sc.name!r}: N = {sc.n}, T = {sc.T:g} s, gains k11 = {g.k11:g}, k12 = {g.k12:g}, "
              f"k21 = {g.k21:g}, k22 = {g.k22:g}, tau_max = {sc.tau_max} samples",
@@ -347,7 +350,7 @@ def cmd_daemon(args) -> int:
     if not 1 <= args.id <= cfg.n:
         return _err(f"--id {args.id}: the config has agents 1..{cfg.n}")
     try:  # 'companion check''s verdicts, before anything touches the vehicle
-        _data, _lines, passed = check_report(cfg)
+        _data, _lines, passed = check_report(cfg, brief=True)
         reasons = [] if passed else _data["reasons"]
     except Exception as exc:  # noqa: BLE001 - a check that cannot run is a refusal, not a traceback
         passed, reasons = False, [f"the start-up check could not run: {type(exc).__name__}: {exc}"]

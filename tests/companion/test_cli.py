@@ -466,3 +466,16 @@ def test_the_daemon_with_profile_writes_a_profile_of_its_ticks_at_exit(tmp_path,
     assert "Traceback" not in err and f"profile of agent 1 written to {prof}" in err
     calls = {fn: st[1] for (path, _, fn), st in pstats.Stats(str(prof)).stats.items() if path.endswith("daemon.py")}
     assert calls.get("tick", 0) > 0  # its ticks
+
+
+@pytest.mark.parametrize("edit", [None, ("k12: -1.0", "k12: 1.0"), ("sampling: exact", "sampling: literal")],
+                         ids=["passing", "unstable", "infeasible"])
+def test_the_daemons_brief_start_up_check_decides_as_the_full_check(paper_yaml, edit):
+    from companion.cli import check_report
+    from companion.config import parse_config_text
+
+    cfg = parse_config_text(paper_yaml if edit is None else paper_yaml.replace(*edit))
+    full, _, passed = check_report(cfg)
+    brief, _, brief_passed = check_report(cfg, brief=True)
+    assert brief_passed == passed == (edit is None)
+    assert brief["reasons"] == full["reasons"]
