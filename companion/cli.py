@@ -68,8 +68,8 @@ def check_report(cfg, plant=None, *, brief: bool = False) -> tuple[dict, list[st
 
     ``plant``: (MultirotorParams, label), from plantcheck.load_plant, to also decide stability with that
     vehicle model inside the loop. ``brief``: only what decides ``passed`` (the daemon's start-up check), without
-    the arbitrary-switching bounds and Algorithm 1's suggestion, which only inform the report: 0.69 -> 0.03 s
-    for the paper's swarm on this machine, several times that on a Pi."""
+    the arbitrary-switching bounds, Algorithm 1's suggestion and the k11 = 0 warning, which only inform the
+    report: 0.69 -> 0.03 s for the paper's swarm on this machine, several times that on a Pi."""
     from .core.formation import max_feasibility_defect
     from .core.stability import check, jsr_verdict
     from .scenario import build
@@ -77,8 +77,7 @@ def check_report(cfg, plant=None, *, brief: bool = False) -> tuple[dict, list[st
     sc = build(cfg)
     horizon = max(sc.schedule.period, int(round(cfg.sim.duration / sc.T)))
     defect = max_feasibility_defect(sc.formation, sc.T, horizon, exact=sc.exact)
-    r = check(sc.schedule, sc.tau, sc.tau_max, sc.gains, sc.T, defect, jsr_max_len=0 if brief else 6,
-              suggest=not brief)
+    r = check(sc.schedule, sc.tau, sc.tau_max, sc.gains, sc.T, defect, brief=brief)
     g = sc.gains
     lines = [f"swarm {sc.name!r}: N = {sc.n}, T = {sc.T:g} s, gains k11 = {g.k11:g}, k12 = {g.k12:g}, "
              f"k21 = {g.k21:g}, k22 = {g.k22:g}, tau_max = {sc.tau_max} samples",

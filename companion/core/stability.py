@@ -386,21 +386,21 @@ def lost_edges_reason(lost: list[tuple[int, int, int]], tau_max: int) -> str:
 
 
 def check(schedule: Schedule, tau: np.ndarray, tau_max: int, gains: Gains, T: float, feasibility_defect: float,
-          feasibility_tol: float = 1e-9, *, jsr_max_len: int = 6, suggest: bool = True) -> CheckReport:
+          feasibility_tol: float = 1e-9, *, brief: bool = False) -> CheckReport:
     """Every condition of Theorem 1, (10), and the numerical verdict.
 
     The report fails (``reasons`` non-empty) when the formation breaks (10),
     when the union of the graphs over a schedule period has no spanning tree
     (the agents cannot agree on one formation: Theorem 1 (ii)), or when the
     numerical verdict is unstable. Theorem 1 failing alone is not a failure:
-    it is only sufficient. Neither the arbitrary-switching bounds (``jsr_max_len``, 0: not computed) nor
-    Algorithm 1's suggestion (``suggest``) changes ``reasons``.
+    it is only sufficient. ``brief`` computes only what ``reasons`` needs: no arbitrary-switching bounds, no
+    Algorithm 1 suggestion and no k11 = 0 warning, which only inform the report.
     """
     dm = schedule.d_max()
     conds = theorem1_conditions(gains, T, dm)
     holds = all(c.ok for c in conds)
     mu = min_spanning_window(schedule)
-    verdict = numeric_verdict(schedule, tau, tau_max, gains, T, jsr_max_len)
+    verdict = numeric_verdict(schedule, tau, tau_max, gains, T, **({"jsr_max_len": 0} if brief else {}))
     feasible = feasibility_defect <= feasibility_tol
     reasons = []
     if not feasible:
@@ -417,9 +417,9 @@ def check(schedule: Schedule, tau: np.ndarray, tau_max: int, gains: Gains, T: fl
         reasons.append(f"the closed loop is unstable: spectral radius over one schedule period = "
                        f"{verdict.rho_period:.6g} >= 1")
     suggestion = sugg_verdict = None
-    if not holds and suggest:
+    if not holds and not brief:
         suggestion = algorithm1_gains(gains, T, dm)
         sugg_verdict = numeric_verdict(schedule, tau, tau_max, suggestion, T)
-    drift = centre_drift_warning(schedule, tau, tau_max, gains, T)
+    drift = None if brief else centre_drift_warning(schedule, tau, tau_max, gains, T)
     return CheckReport(dm, conds, holds, mu, feasibility_defect, feasible, verdict, suggestion,
                        sugg_verdict, reasons, [drift] if drift else [], lost)

@@ -347,9 +347,9 @@ class Multirotor:
         g, h = GRAVITY, pr.hover_thrust
         ax, ay = acc_sp[:, 0], acc_sp[:, 1]
         xy = np.hypot(ax, ay)
-        cos_b = np.minimum(g / np.sqrt(xy * xy + g * g), 1.0)
-        angle = np.minimum(np.arccos(cos_b), self._tilt)
-        flat = xy < 1e-7 * np.sqrt(xy * xy + g * g)  # no horizontal direction: PX4 takes x
+        norm = np.sqrt(xy * xy + g * g)  # |(-ax, -ay, g)|
+        angle = np.minimum(np.arccos(np.minimum(g / norm, 1.0)), self._tilt)
+        flat = xy < 1e-7 * norm  # no horizontal direction: PX4 takes x
         safe = np.where(flat, 1.0, xy)
         rx = np.where(flat, 1.0, -ax / safe)
         ry = np.where(flat, 0.0, -ay / safe)

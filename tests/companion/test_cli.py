@@ -468,14 +468,16 @@ def test_the_daemon_with_profile_writes_a_profile_of_its_ticks_at_exit(tmp_path,
     assert calls.get("tick", 0) > 0  # its ticks
 
 
-@pytest.mark.parametrize("edit", [None, ("k12: -1.0", "k12: 1.0"), ("sampling: exact", "sampling: literal")],
-                         ids=["passing", "unstable", "infeasible"])
-def test_the_daemons_brief_start_up_check_decides_as_the_full_check(paper_yaml, edit):
+@pytest.mark.parametrize("edit,ok", [(None, True), (("k11: -5.0", "k11: 0.0"), True),
+                                     (("k12: -1.0", "k12: 1.0"), False),
+                                     (("sampling: exact", "sampling: literal"), False)],
+                         ids=["passing", "k11_zero_warned", "unstable", "infeasible"])
+def test_the_daemons_brief_start_up_check_decides_as_the_full_check(paper_yaml, edit, ok):
     from companion.cli import check_report
     from companion.config import parse_config_text
 
     cfg = parse_config_text(paper_yaml if edit is None else paper_yaml.replace(*edit))
     full, _, passed = check_report(cfg)
     brief, _, brief_passed = check_report(cfg, brief=True)
-    assert brief_passed == passed == (edit is None)
+    assert brief_passed == passed == ok
     assert brief["reasons"] == full["reasons"]
