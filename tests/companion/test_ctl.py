@@ -74,16 +74,15 @@ def test_the_ground_computes_df_against_the_slots_the_start_assigned():
 
 def test_monitor_publishes_the_ground_heartbeat_and_status_does_not():
     import asyncio
-    import socket
 
     from companion import keys
     from companion.config import TransportConfig
     from companion.ctl import watch
     from companion.transport.zenoh_transport import ZenohTransport
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    from tests.ports import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = make_config()
     listener = ZenohTransport(TransportConfig(mode="peer", listen=[ep]))
     got = []

@@ -5,7 +5,6 @@ router session; delays are injected on the receive side of real zenoh
 traffic (sim_harness.faults.ImpairedTransport)."""
 
 import asyncio
-import socket
 import time
 
 import numpy as np
@@ -16,12 +15,7 @@ from companion.transport.zenoh_transport import ZenohTransport
 from sim_harness.faults import ImpairedTransport
 from tests.companion.daemon_harness import Fleet, make_config
 from tests.companion.test_daemon import _bad_states
-
-
-def _port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from tests.ports import free_port
 
 
 def run(coro):
@@ -29,7 +23,7 @@ def run(coro):
 
 
 async def _fleet(cfg, ids=(1, 2, 3, 4)):
-    port = _port()
+    port = free_port()
     # a listening peer session plays the ground router's part for the client sessions
     router = ZenohTransport(TransportConfig(mode="peer", listen=[f"tcp/127.0.0.1:{port}"]))
     await router.start()
