@@ -305,13 +305,10 @@ def test_check_ignores_a_tau_above_tau_max_between_agents_that_never_hear_each_o
 # --------------------------------------------------- the daemon's start-up check
 
 
-def _daemon(capsys, path, *extra):
-    from companion.cli import main
-
-    rc = main(["--id", "1", "--config", path, *extra])
-    out, err = capsys.readouterr()
-    assert "Traceback" not in out + err
-    return rc, err
+def _daemon(path, *extra):
+    r = run("--id", "1", "--config", path, *extra)
+    assert "Traceback" not in r.stdout + r.stderr
+    return r.returncode, r.stderr
 
 
 @pytest.fixture
@@ -348,7 +345,7 @@ _REFUSED = {
 
 
 @pytest.mark.parametrize("case", list(_REFUSED), ids=list(_REFUSED))
-def test_the_daemon_refuses_a_config_that_fails_the_check_with_the_reason_and_exit_2(tmp_path, paper_yaml, capsys,
+def test_the_daemon_refuses_a_config_that_fails_the_check_with_the_reason_and_exit_2(tmp_path, paper_yaml,
                                                                                     no_flight, case):
     *edits, expected = _REFUSED[case]
     text = paper_yaml
@@ -356,7 +353,7 @@ def test_the_daemon_refuses_a_config_that_fails_the_check_with_the_reason_and_ex
         assert old in text
         text = text.replace(old, new)
     path = write(tmp_path, text)
-    rc, err = _daemon(capsys, path)
+    rc, err = _daemon(path)
     assert rc == 2 and not no_flight
     assert f"companion: error: {path}: {expected}" in err
     assert "--force flies it anyway" in err
@@ -368,9 +365,9 @@ def test_the_daemon_refuses_a_config_that_fails_the_check_with_the_reason_and_ex
     (("  max_velocity: 3.5", "  mocap_land_after: 0.2\n  max_velocity: 3.5"),
      ":47: safety.mocap_land_after: 0.2 s must be longer than safety.mocap_timeout = 0.3 s"),
 ], ids=["geofence min above max", "mocap_land_after below mocap_timeout"])
-def test_the_daemon_refuses_a_cross_field_config_error_with_its_line_and_exit_2(tmp_path, paper_yaml, capsys,
+def test_the_daemon_refuses_a_cross_field_config_error_with_its_line_and_exit_2(tmp_path, paper_yaml,
                                                                                 no_flight, edit, expected):
-    rc, err = _daemon(capsys, write(tmp_path, paper_yaml.replace(*edit)))
+    rc, err = _daemon(write(tmp_path, paper_yaml.replace(*edit)))
     assert rc == 2 and not no_flight
     (line,) = err.splitlines()
     assert line.startswith(f"companion: error: swarm.yaml{expected}")
@@ -383,9 +380,9 @@ def test_the_real_daemon_process_refuses_a_failing_config_without_a_traceback(tm
     assert r.stdout == ""
 
 
-def test_the_daemon_with_force_flies_a_failing_config_and_is_told_every_reason(tmp_path, paper_yaml, capsys,
+def test_the_daemon_with_force_flies_a_failing_config_and_is_told_every_reason(tmp_path, paper_yaml,
                                                                               no_flight):
-    rc, err = _daemon(capsys, write(tmp_path, paper_yaml.replace("k12: -1.0", "k12: 1.0")), "--force")
+    rc, err = _daemon(write(tmp_path, paper_yaml.replace("k12: -1.0", "k12: 1.0")), "--force")
     assert rc == 0 and "refusing" not in err
     ((cfg, agent_id, kw),) = no_flight
     assert agent_id == 1 and len(kw["forced"]) == 1 and kw["forced"][0].startswith("the closed loop is unstable")
@@ -416,8 +413,8 @@ def test_forced_reasons_are_logged_as_errors_when_the_daemon_starts(monkeypatch,
 
 @pytest.mark.parametrize("path", sorted(EXAMPLES.glob("*.yaml")) + [EXAMPLES.parent / "deploy" / "swarm.yaml"],
                          ids=lambda p: p.name)
-def test_every_example_config_passes_the_start_up_check_and_starts(path, capsys, no_flight):
-    rc, err = _daemon(capsys, str(path))
+def test_every_example_config_passes_the_start_up_check_and_starts(path, no_flight):
+    rc, err = _daemon(str(path))
     assert rc == 0, err
     ((_cfg, _id, kw),) = no_flight
     assert kw["forced"] == []
