@@ -65,13 +65,14 @@ def test_measured_tau_matches_an_injected_delay():
             link = d1.neighbours.links[2]
             delays = np.array(link.delays)[-20:]
             undelayed = np.array(d1.neighbours.links[4].delays)[-20:]
-            # every one the link's 100 ms at least, plus what the loop that delivers it (four daemons in one
-            # process) runs late: on a loaded machine as much as it likes, so no upper bound here
-            assert np.all(delays >= 0.0995), delays
+            # the link's 100 ms: on virtual time no loop runs late, so within a sample of it however loaded
+            assert np.all(delays >= 0.0995) and np.median(delays) <= 0.1 + cfg.T, delays
             k = d1.clock.k_now()
             stats = link.stats(cfg.T, k, True)
-            assert stats.mean_ms >= 99.5
-            assert k - link.newest_at(k).k >= 2  # 100 ms = 2 samples
+            assert 99.5 <= stats.mean_ms <= 1e3 * (0.1 + cfg.T)
+            # 100 ms = 2 samples, +1 between ticks until the gather window of the next
+            assert k - link.newest_at(k).k in (2, 3, 4)
+            assert np.median(undelayed) < 0.01
             # the undelayed link, delivered by the same loop over the same second, measures the 100 ms less
             assert np.median(undelayed) + 0.05 < np.median(delays), (undelayed, delays)
     run(go())
@@ -154,9 +155,9 @@ def test_malformed_messages_are_counted_and_dropped_while_the_loop_keeps_its_rat
                 assert counts.get(reason, 0) >= 1, (reason, counts)  # the first of each fits in the burst
             assert counts.get("rate_limited", 0) > 0  # 350 a second on agent 2's key: most never decoded
             assert sum(counts.values()) >= 50 * (len(bad) + 1), counts  # and every one counted
-            # the loop ticked on through the flood (most of its samples: a loaded machine misses some, no flood
-            # needed; the loop's own rate is benchmarks' business)
-            assert samples > 10 and ticked >= samples / 2, (ticked, samples)  # samples: a second and more
+            # the loop ticked on through the flood, every sample (on virtual time a loaded machine misses none;
+            # the loop's own rate on the wall clock is benchmarks' business)
+            assert samples > 10 and ticked >= samples - 1, (ticked, samples)  # samples: a second and more
             assert 2 not in d.neighbours.links or d.neighbours.links[2].received == 0
     run(go())
 
