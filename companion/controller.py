@@ -197,15 +197,18 @@ class FormationController:
         self.hold_point = None  # a HOVER after the formation (CmdHold, PeerHold) holds where it left it
         return (v_sp, a_sp), info, edges
 
-    def hold_setpoint(self, p3, latch: bool = True, v3=None, v_vehicle=None):
+    def hold_setpoint(self, p3, latch: bool = True, v3=None, v_vehicle=None, climb: bool = False):
         """Hold the point where the autopilot took our setpoints (HOVER in OFFBOARD, or before the
         epoch). Until it does (``latch`` False: PX4 holds on its own, e.g. still settling after its
         take-off), the point follows the vehicle, so that OFFBOARD starts with a still setpoint
-        instead of pulling the vehicle back to where streaming began."""
+        instead of pulling the vehicle back to where streaming began. ``climb`` (the hover straight
+        after the take-off, which PX4 ends up to NAV_MC_ALT_RAD = 0.8 m short of its height): the point
+        is at least the take-off height, as PX4's own Hold's would be."""
         self._ref = None
         if self.hold_point is None or not latch:
             self.hold_point = np.array(p3, dtype=float)
-            self.hold_point[2] = max(self.hold_point[2], self.ground_z + 0.2)
+            floor = self.ground_z + (self.altitude if climb else 0.2)
+            self.hold_point[2] = max(self.hold_point[2], floor)
             self._hold_integral = np.zeros(3)
             self._hold_bias = np.zeros(3)
         err = self.hold_point - p3

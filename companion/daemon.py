@@ -192,7 +192,8 @@ class Daemon:
             for ev, detail in self.separation.derive(own, positions):
                 self.post(ev, detail)
         elif out in (S.Output.STREAM_FORMATION, S.Output.STREAM_HOLD) and fresh:
-            setpoint = ctrl.hold_setpoint(p3, latch=vs.mode == AutopilotMode.OFFBOARD, v3=v3, v_vehicle=vs.velocity)
+            setpoint = ctrl.hold_setpoint(p3, latch=vs.mode == AutopilotMode.OFFBOARD, v3=v3, v_vehicle=vs.velocity,
+                                          climb=self.sm.after_takeoff)
         else:
             ctrl.idle()
         if setpoint is not None:

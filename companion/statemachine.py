@@ -913,6 +913,12 @@ class FlightStateMachine:
         return self.phase.is_terminal
 
     @property
+    def after_takeoff(self) -> bool:
+        """HOVER straight after TAKEOFF: PX4 reports its Hold once within NAV_MC_ALT_RAD (0.8 m) of the take-off
+        height and climbs on, so this hover still has the climb to finish."""
+        return self.phase == Phase.HOVER and bool(self.history) and self.history[-1].source == Phase.TAKEOFF
+
+    @property
     def wants_exit(self) -> bool:
         """A Shutdown was received and the vehicle is not (or no longer) airborne."""
         return self.exit_requested and not self.phase.is_airborne

@@ -1,20 +1,22 @@
 """The ``sim`` vehicle driver: an in-process stand-in for PX4 + MAVSDK.
 
-The plant (companion.models: the realistic multirotor, or an ideal
-vehicle) runs in real time in its own asyncio task, every ``dt`` seconds. A
-small autopilot mimics what the daemon relies on in PX4:
+The emulated autopilot of :mod:`companion.models.autopilot` (the one the PX4 stand-in shares: its body,
+position control, take-off, landing, land detector and auto-disarm, with PX4 v1.16's defaults) runs in
+real time in its own asyncio timer, every ``dt`` seconds, in PX4's NED frame about ``home``. A small
+commander mimics what the daemon relies on in PX4:
 
-* disarmed on the ground until ``arm``; ``takeoff`` climbs to the height and
-  holds (AutopilotMode.TAKEOFF, then HOLD), ``hold`` holds the current point,
-  ``land`` descends at 0.7 m/s (MPC_LAND_SPEED) and disarms on touchdown,
-  ``kill`` cuts the motors (the vehicle falls);
+* disarmed on the ground until ``arm``, and disarmed again after COM_DISARM_PRFLT (10 s) on the ground
+  without a take-off; ``takeoff`` climbs at MPC_TKO_SPEED to the height (AutopilotMode.TAKEOFF, then HOLD
+  once within NAV_MC_ALT_RAD of it, and on up to it), ``hold`` holds the current point, ``land`` descends at
+  MPC_LAND_SPEED and disarms COM_DISARM_LAND after the land detector's touchdown (LNDMC_TRIG_TIME), ``kill``
+  cuts the motors (the vehicle falls); ``autopilot`` overrides those parameters;
 * OFFBOARD is refused unless setpoints arrived within the last 0.5 s; in
   OFFBOARD the plant follows the latest setpoint, which (like MAVSDK, which
   re-sends the last setpoint at 20 Hz) it keeps following however old it is:
   the daemon's own watchdog must catch a stalled loop;
 * test hooks: ``pilot_takeover()`` (the mode switches to MANUAL and the
   pilot holds position), ``lose_link()`` / ``restore_link()``,
-  ``refuse_offboard``; the first three are its ``faults`` (``pilot_takeover``,
+  ``refuse_offboard``, ``hover_at(p)``; the first three are its ``faults`` (``pilot_takeover``,
   ``link_loss``, ``link_restore``);
 * simulated motion capture: ``measure()``, ``measure_latency`` old.
 
@@ -28,40 +30,19 @@ import asyncio
 import logging
 import threading
 import time
+from collections.abc import Mapping
 
 import numpy as np
 
-from ..models.multirotor import GRAVITY, Multirotor, MultirotorParams
+from ..frames import enu_to_ned
+from ..models import autopilot as ap
+from ..models.multirotor import MultirotorParams
 
 from .base import AutopilotMode, Vehicle, VehicleError, VehicleState
 
 log = logging.getLogger("companion.vehicle.sim")
 
-POS_P = 0.95  # MPC_XY_P: the autopilot's position hold gain
-Z_P = 1.0  # MPC_Z_P
-LAND_SPEED = 0.7  # MPC_LAND_SPEED
-TAKEOFF_SPEED = 1.0  # MPC_TKO_SPEED (1.5 in PX4; slower here to keep tests short but gentle)
 OFFBOARD_FRESH = 0.5  # s: setpoints must be this fresh for OFFBOARD to be accepted
-
-
-class IdealPlant:
-    """A vehicle that follows the feed-forward acceleration exactly (or, with
-    velocity only, reaches the velocity setpoint in one control period)."""
-
-    def __init__(self, dt: float, T: float):
-        self.dt, self.T = dt, T
-        self.p = np.zeros((1, 3))
-        self.v = np.zeros((1, 3))
-
-    def reset(self, p0, v0) -> None:
-        self.p = np.array(p0, dtype=float).reshape(1, 3)
-        self.v = np.array(v0, dtype=float).reshape(1, 3)
-
-    def step(self, v_sp, a_ff=None) -> None:
-        v_sp = np.asarray(v_sp, dtype=float).reshape(1, 3)
-        a = (v_sp - self.v) / self.T if a_ff is None else np.asarray(a_ff, dtype=float).reshape(1, 3)
-        self.p = self.p + self.dt * self.v + 0.5 * self.dt ** 2 * a
-        self.v = self.v + self.dt * a
 
 
 class SimVehicle(Vehicle):
@@ -69,35 +50,38 @@ class SimVehicle(Vehicle):
 
     def __init__(self, *, plant: str = "realistic", params: MultirotorParams | None = None, T: float = 0.05,
                  dt: float = 0.01, home=(0.0, 0.0, 0.0), seed: int = 0, refuse_offboard: bool = False,
-                 clock=time.time):
+                 clock=time.time, autopilot: Mapping[str, float] | None = None):
+        """plant: the body (companion.models.autopilot.Body: ``realistic`` or ``ideal``), stepped every ``dt``
+        s; T: the control period; autopilot: overrides of :data:`companion.models.autopilot.PX4_DEFAULTS`."""
         self.dt = dt
         self.T = T
         self.clock = clock
         self.plant_kind = plant
-        if plant == "realistic":
-            self.plant = Multirotor(params or MultirotorParams(), T=dt, n_agents=1, dim=3)
-        elif plant == "ideal":
-            self.plant = IdealPlant(dt, T)
-        else:
-            raise ValueError(f"unknown plant {plant!r}: expected 'ideal' or 'realistic'")
+        self.prm = dict(ap.PX4_DEFAULTS)
+        for k, v in (autopilot or {}).items():
+            if k not in self.prm:
+                raise ValueError(f"unknown autopilot parameter {k!r}: expected one of {', '.join(self.prm)}")
+            self.prm[k] = float(v)
+        self.body = ap.Body(plant, dt, params)
         self.home = np.array(home, dtype=float)
-        self.plant.reset(self.home[None], np.zeros((1, 3)))
         self.rng = np.random.default_rng(seed)
         self.refuse_offboard = refuse_offboard
         self._lock = threading.Lock()
         self._mode = AutopilotMode.UNKNOWN
         self._armed = False
+        self._armed_at = 0.0
+        self._taken_off = False  # since arming (COM_DISARM_PRFLT / COM_DISARM_LAND)
         self._connected = False
         self._link = True
         self._killed = False
-        self._target = self.home.copy()
-        self._sp_v = np.zeros(3)
+        self._ld = ap.LandDetector(clock())
+        self._target = np.zeros(3)  # NED, of TAKEOFF / HOLD / LAND / MANUAL
+        self._sp_v = np.zeros(3)  # ENU, as sent
         self._sp_a: np.ndarray | None = None
+        self._sp_ned: tuple[np.ndarray, np.ndarray | None] = (np.zeros(3), None)
         self._sp_time = -np.inf
         self.setpoints_received = 0
         self._timer: asyncio.Handle | None = None  # the plant's next step
-        self._vz_fall = 0.0
-        self._landed_since: float | None = None
 
     # ------------------------------------------------------------ lifecycle
     async def connect(self, timeout: float) -> None:
@@ -121,15 +105,18 @@ class SimVehicle(Vehicle):
         self._check_link("arm")
         if self._killed:
             raise VehicleError("arm refused: the vehicle was killed")
-        self._armed = True
+        with self._lock:
+            if not self._armed:
+                self._armed, self._armed_at, self._taken_off = True, self.clock(), False
+                self._ld.candidate_since = None
 
     async def takeoff(self, altitude: float) -> None:
         self._check_link("takeoff")
         if not self._armed:
             raise VehicleError("takeoff refused: not armed")
         with self._lock:
-            p = self.plant.p[0].copy()
-            self._target = np.array([p[0], p[1], self.home[2] + altitude])
+            p = self.body.p
+            self._target = np.array([p[0], p[1], -float(altitude)])
             self._mode = AutopilotMode.TAKEOFF
 
     def set_setpoint(self, velocity, acceleration, yaw_deg: float) -> None:
@@ -137,13 +124,14 @@ class SimVehicle(Vehicle):
             return  # lost on the way, as over a dead radio link
         v = np.asarray(velocity, dtype=float).reshape(3)
         a = None if acceleration is None else np.asarray(acceleration, dtype=float).reshape(3)
+        ned = (enu_to_ned(v), None if a is None else enu_to_ned(a))
         with self._lock:
             self._sp_v, self._sp_a, self._sp_time = v.copy(), None if a is None else a.copy(), self.clock()
+            self._sp_ned = ned
             self.setpoints_received += 1
 
     def safe_setpoint_threadsafe(self) -> None:
-        """Zero velocity, no feed-forward: what the watchdog sends when the loop stalls (a zero feed-forward
-        would keep the ideal plant at its velocity)."""
+        """Zero velocity, no feed-forward: what the watchdog sends when the loop stalls."""
         self.set_setpoint(np.zeros(3), None, 0.0)
 
     async def start_offboard(self) -> None:
@@ -163,26 +151,27 @@ class SimVehicle(Vehicle):
 
     async def hold(self) -> None:
         self._check_link("hold")
-        with self._lock:
-            self._target = self.plant.p[0].copy()
-            self._mode = AutopilotMode.HOLD
+        self._switch(AutopilotMode.HOLD)
 
     async def land(self) -> None:
         self._check_link("land")
-        with self._lock:
-            self._target = self.plant.p[0].copy()
-            self._mode = AutopilotMode.LAND
+        self._switch(AutopilotMode.LAND)
 
     async def kill(self) -> None:
-        self._armed = False
-        self._killed = True
-        self._mode = AutopilotMode.OTHER
+        with self._lock:
+            self._armed = False
+            self._killed = True
+            self._mode = AutopilotMode.OTHER
+
+    def _switch(self, mode: AutopilotMode) -> None:
+        """To an auto or pilot mode that holds (or lands at) the point where the vehicle is now."""
+        with self._lock:
+            self._target = self.body.p
+            self._mode = mode
 
     # ------------------------------------------------------------ test hooks
     def pilot_takeover(self) -> None:
-        with self._lock:
-            self._target = self.plant.p[0].copy()
-            self._mode = AutopilotMode.MANUAL
+        self._switch(AutopilotMode.MANUAL)
 
     def lose_link(self) -> None:
         self._link = False
@@ -190,80 +179,86 @@ class SimVehicle(Vehicle):
     def restore_link(self) -> None:
         self._link = True
 
+    def hover_at(self, position) -> None:
+        """Put the vehicle armed and flying in HOLD at ``position`` (ENU), as after a daemon restart in flight."""
+        ned = enu_to_ned(np.asarray(position, dtype=float) - self.home)
+        with self._lock:
+            self.body.reset(ned, np.zeros(3))
+            self._armed, self._taken_off, self._target = True, True, ned.copy()
+            self._ld.landed = ned[2] > -ap.AIRBORNE_HEIGHT
+            self._mode = AutopilotMode.HOLD
+
     @property
     def faults(self):
         return {"pilot_takeover": self.pilot_takeover, "link_loss": self.lose_link,
                 "link_restore": self.restore_link}
 
     # ------------------------------------------------------------ telemetry
+    def _enu(self, p_ned: np.ndarray) -> np.ndarray:
+        return self.home + enu_to_ned(p_ned)
+
     def state(self) -> VehicleState:
         with self._lock:
-            p, v = self.plant.p[0].copy(), self.plant.v[0].copy()
+            p, v, landed = self.body.p, self.body.v, self._ld.landed
         return VehicleState(
             time=self.clock(), connected=self._connected and self._link, armed=self._armed,
-            in_air=bool(p[2] - self.home[2] > 0.05), mode=self._mode, position=p, velocity=v, battery=1.0,
+            in_air=not landed, mode=self._mode, position=self._enu(p), velocity=enu_to_ned(v), battery=1.0,
             health_ok=True,
         )
 
     @property
     def measure_latency(self) -> float:
         """The realistic plant's ``mocap_latency``; the ideal plant is measured exactly (0)."""
-        return float(self.plant.params.mocap_latency) if isinstance(self.plant, Multirotor) else 0.0
+        return self.body.mocap_latency
 
     def measure(self) -> tuple[float, np.ndarray, np.ndarray]:
         """What motion capture sees now: (time, position, velocity), with the
         plant's noise and latency."""
         with self._lock:
-            if isinstance(self.plant, Multirotor):
-                p, v = self.plant.measure(self.rng)
-                p, v = p[0], v[0]
-            else:
-                p, v = self.plant.p[0].copy(), self.plant.v[0].copy()
-        return self.clock(), p, v
+            p, v = self.body.measure(self.rng)
+        return self.clock(), self._enu(p), enu_to_ned(v)
 
-    # ----------------------------------------------------------- the plant
-    def _autopilot_velocity(self, p: np.ndarray) -> np.ndarray:
-        err = self._target - p
-        v = np.array([POS_P * err[0], POS_P * err[1], Z_P * err[2]])
-        if self._mode == AutopilotMode.TAKEOFF:
-            v[2] = np.clip(v[2], -TAKEOFF_SPEED, TAKEOFF_SPEED)
-            if abs(err[2]) < 0.05:
+    # ----------------------------------------------------------- the autopilot
+    def _control(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, bool]:
+        """(velocity setpoint NED, feed-forward or None, wants to fly) of the mode, from the shared autopilot."""
+        mode, prm = self._mode, self.prm
+        if mode == AutopilotMode.OFFBOARD:
+            v_sp, a_ff = self._sp_ned
+            return v_sp, a_ff, not self._ld.landed or v_sp[2] < -0.05 or (a_ff is not None and a_ff[2] < -0.1)
+        if mode == AutopilotMode.TAKEOFF:
+            v, reached = ap.takeoff_control(p, self._target, prm)
+            if reached:  # the navigator switches to Hold, which climbs on to the take-off point
                 self._mode = AutopilotMode.HOLD
-        elif self._mode == AutopilotMode.LAND:
-            v[2] = -LAND_SPEED
-        return v
+            return v, None, True
+        if mode == AutopilotMode.LAND:
+            return ap.land_control(p, self._target, prm), None, not self._ld.landed
+        if mode in (AutopilotMode.HOLD, AutopilotMode.MANUAL):
+            return ap.hold_control(p, self._target, prm), None, not self._ld.landed
+        return np.zeros(3), None, False
 
     def _step(self) -> None:
         with self._lock:
-            p = self.plant.p[0].copy()
-            on_ground = p[2] <= self.home[2] + 1e-3
+            now = self.clock()
+            body = self.body
             if not self._armed:
-                if on_ground:
-                    self._vz_fall = 0.0
-                    return
-                self._vz_fall -= GRAVITY * self.dt  # motors off in the air: it falls
-                p[2] = max(self.home[2], p[2] + self._vz_fall * self.dt)
-                self.plant.reset(p[None], np.zeros((1, 3)))
-                return
-            if self._mode == AutopilotMode.OFFBOARD:
-                self.plant.step(self._sp_v[None], None if self._sp_a is None else self._sp_a[None])
-            elif self._mode in (AutopilotMode.TAKEOFF, AutopilotMode.HOLD, AutopilotMode.LAND,
-                                AutopilotMode.MANUAL):
-                if self._mode != AutopilotMode.TAKEOFF and on_ground and self._mode != AutopilotMode.LAND:
-                    return  # armed on the ground, idle
-                self.plant.step(self._autopilot_velocity(p)[None], None)
-            p = self.plant.p[0]
-            if p[2] < self.home[2]:  # the ground
-                q = p.copy()
-                q[2] = self.home[2]
-                self.plant.reset(q[None], np.zeros((1, 3)))
-            if self._mode == AutopilotMode.LAND and self.plant.p[0][2] <= self.home[2] + 0.02:
-                now = self.clock()
-                self._landed_since = self._landed_since or now
-                if now - self._landed_since > 0.3:  # touchdown: disarm (COM_DISARM_LAND, shortened)
-                    self._armed = False
+                if body.on_ground:
+                    body.hold_on_ground()
+                else:
+                    body.fall()  # motors off in the air
+            else:
+                v_sp, a_ff, fly = self._control(body.p)
+                if fly:
+                    body.step(v_sp, a_ff)
+                else:
+                    body.hold_on_ground()  # armed on the ground, idle
+            event = self._ld.update(now, body.p, body.v, self._armed, self.prm["LNDMC_TRIG_TIME"] if self._armed else 0.0)
+            if event == "takeoff" and self._armed:
+                self._taken_off = True
+            if self._armed and self._ld.landed and ap.auto_disarm(now, self._ld.landed_since, self._armed_at,
+                                                                   self._taken_off, self.prm):
+                self._armed = False
+                if self._mode == AutopilotMode.LAND:
                     self._mode = AutopilotMode.HOLD
-                    self._landed_since = None
 
     def _run(self, loop: asyncio.AbstractEventLoop, t: float | None = None) -> None:
         """The plant's step due at ``t`` (the first: now), and a timer for the next one at t + dt (a timer, not

@@ -289,7 +289,7 @@ class Commander:
         self._armed_at = now
         self._taken_off_since_arming = False
         self._arming_time_utc = int(time.time() * 1e6)
-        self._landing_candidate_since = None
+        self._ld.candidate_since = None
         if self._nav_state in ("AUTO_LOITER", "POSCTL", "ALTCTL"):
             self._target = self._plant.p
         self._statustext(mavlink.MAV_SEVERITY_INFO, "Armed by external command")
@@ -341,10 +341,12 @@ class Commander:
 
     def _on_nav_state(self, old: str, new: str, now: float) -> None:
         if new == "AUTO_TAKEOFF":
+            # takeoff.cpp: MIS_TAKEOFF_ALT above home, which is the estimate's ground (set at arming), not the origin
             est = self._est()[0]
-            alt_now = -est[2]
+            if self._landed:
+                self._takeoff_ground = float(est[2])
             tgt = est.copy()
-            tgt[2] = -max(self._takeoff_alt, alt_now if not self._landed else 0.0)
+            tgt[2] = min(self._takeoff_ground - self._takeoff_alt, est[2] if not self._landed else math.inf)
             self._target = tgt
         elif new == "AUTO_LOITER":
             if old == "AUTO_TAKEOFF" and self._target is not None:

@@ -12,7 +12,8 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from sim_harness.plants import MultirotorParams  # noqa: E402
+from companion.models.autopilot import PX4_DEFAULTS as _PX4  # noqa: E402
+from companion.models.multirotor import MultirotorParams  # noqa: E402
 
 _log = logging.getLogger("sim_harness.px4_standin")
 
@@ -23,7 +24,8 @@ _log = logging.getLogger("sim_harness.px4_standin")
 _I = mavlink.MAV_PARAM_TYPE_INT32
 _F = mavlink.MAV_PARAM_TYPE_REAL32
 
-#: name -> (MAV_PARAM_TYPE, default). Source yaml file in PX4 named in docs/px4_standin.md.
+#: name -> (MAV_PARAM_TYPE, default). Source yaml file in PX4 named in docs/px4_standin.md; the defaults the
+#: emulated autopilot reads come from companion.models.autopilot.PX4_DEFAULTS.
 PARAM_DEFAULTS: dict[str, tuple[int, float]] = {
     # ekf2 (params_external_vision.yaml, params_height.yaml)
     "EKF2_EV_CTRL": (_I, 0),
@@ -33,8 +35,8 @@ PARAM_DEFAULTS: dict[str, tuple[int, float]] = {
     "COM_OF_LOSS_T": (_F, 1.0),
     "COM_OBL_RC_ACT": (_I, 0),
     "COM_RC_IN_MODE": (_I, 3),
-    "COM_DISARM_LAND": (_F, 2.0),
-    "COM_DISARM_PRFLT": (_F, 10.0),
+    "COM_DISARM_LAND": (_F, _PX4["COM_DISARM_LAND"]),
+    "COM_DISARM_PRFLT": (_F, _PX4["COM_DISARM_PRFLT"]),
     "COM_FAIL_ACT_T": (_F, 5.0),
     "COM_RCL_EXCEPT": (_I, 0),
     "COM_DL_LOSS_T": (_I, 10),
@@ -43,34 +45,34 @@ PARAM_DEFAULTS: dict[str, tuple[int, float]] = {
     "NAV_DLL_ACT": (_I, 0),
     # navigator
     "MIS_TAKEOFF_ALT": (_F, 2.5),
-    "NAV_MC_ALT_RAD": (_F, 0.8),
+    "NAV_MC_ALT_RAD": (_F, _PX4["NAV_MC_ALT_RAD"]),
     "NAV_ACC_RAD": (_F, 2.0),
     "RTL_RETURN_ALT": (_F, 60.0),
     "RTL_DESCEND_ALT": (_F, 30.0),
     "RTL_MIN_DIST": (_F, 10.0),
     "RTL_CONE_ANG": (_I, 45),
     # mc_pos_control gains / limits
-    "MPC_XY_P": (_F, 0.95),
-    "MPC_Z_P": (_F, 1.0),
+    "MPC_XY_P": (_F, _PX4["MPC_XY_P"]),
+    "MPC_Z_P": (_F, _PX4["MPC_Z_P"]),
     "MPC_XY_VEL_P_ACC": (_F, 1.8),
     "MPC_XY_VEL_I_ACC": (_F, 0.4),
     "MPC_XY_VEL_D_ACC": (_F, 0.2),
     "MPC_Z_VEL_P_ACC": (_F, 4.0),
     "MPC_Z_VEL_I_ACC": (_F, 2.0),
     "MPC_Z_VEL_D_ACC": (_F, 0.0),
-    "MPC_XY_VEL_MAX": (_F, 12.0),
-    "MPC_XY_CRUISE": (_F, 5.0),
-    "MPC_Z_VEL_MAX_UP": (_F, 3.0),
-    "MPC_Z_VEL_MAX_DN": (_F, 1.5),
-    "MPC_Z_V_AUTO_UP": (_F, 3.0),
-    "MPC_Z_V_AUTO_DN": (_F, 1.5),
-    "MPC_TKO_SPEED": (_F, 1.5),
-    "MPC_LAND_SPEED": (_F, 0.7),
+    "MPC_XY_VEL_MAX": (_F, _PX4["MPC_XY_VEL_MAX"]),
+    "MPC_XY_CRUISE": (_F, _PX4["MPC_XY_CRUISE"]),
+    "MPC_Z_VEL_MAX_UP": (_F, _PX4["MPC_Z_VEL_MAX_UP"]),
+    "MPC_Z_VEL_MAX_DN": (_F, _PX4["MPC_Z_VEL_MAX_DN"]),
+    "MPC_Z_V_AUTO_UP": (_F, _PX4["MPC_Z_V_AUTO_UP"]),
+    "MPC_Z_V_AUTO_DN": (_F, _PX4["MPC_Z_V_AUTO_DN"]),
+    "MPC_TKO_SPEED": (_F, _PX4["MPC_TKO_SPEED"]),
+    "MPC_LAND_SPEED": (_F, _PX4["MPC_LAND_SPEED"]),
     "MPC_TILTMAX_AIR": (_F, 45.0),
     "MPC_THR_HOVER": (_F, 0.5),
     "MPC_YAWRAUTO_MAX": (_F, 45.0),
     # land detector
-    "LNDMC_TRIG_TIME": (_F, 1.0),
+    "LNDMC_TRIG_TIME": (_F, _PX4["LNDMC_TRIG_TIME"]),
     # mavlink / system
     "MAV_SYS_ID": (_I, 1),
     "MAV_COMP_ID": (_I, 1),

@@ -44,10 +44,9 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from .commander import Commander  # noqa: E402
-from .control import (
-    Controllers,  # noqa: E402
-    _PlantNED,  # noqa: E402
-)
+from companion.models.autopilot import Body, LandDetector  # noqa: E402
+
+from .control import Controllers  # noqa: E402
 from .link import (  # noqa: E402
     _DEFAULT_HOME,
     _STREAM_DEFAULT_HZ,
@@ -69,8 +68,7 @@ class PX4StandIn(Link, Commander, Controllers, Parameters):
     Parameters
     ----------
     instance: SITL instance ``i``: system id ``1 + i``, GCS port ``14540 + i``.
-    plant: ``"realistic"`` (:class:`sim_harness.plants.Multirotor`) or ``"ideal"``
-        (velocity setpoint realised at once).
+    plant: ``"realistic"`` or ``"ideal"``: the body of :class:`companion.models.autopilot.Body`.
     gcs_host, gcs_port: where to send before any packet arrived (then: the sender).
     local_port: port to bind; None = ``18570 + i`` like SITL, 0 = ephemeral.
     home: (lat deg, lon deg, alt m AMSL) of home and of the local NED origin.
@@ -134,7 +132,7 @@ class PX4StandIn(Link, Commander, Controllers, Parameters):
         self._param_names = sorted(self._params)
 
         # vehicle
-        self._plant = _PlantNED(plant, self.T, self._plant_params())
+        self._plant = Body(plant, self.T, self._plant_params())
         self._plant.reset(np.array([start_ned[0], start_ned[1], 0.0]), np.zeros(3))
         self.plant_kind = plant
         self._origin = (float(home[0]), float(home[1]), float(home[2]))
@@ -153,11 +151,10 @@ class PX4StandIn(Link, Commander, Controllers, Parameters):
         self._nav_state = "AUTO_LOITER"
         self._nav_state_after_disarming = "AUTO_LOITER"
         self._failsafe: str | None = None
-        self._landed = True
-        self._landed_since = 0.0
-        self._landing_candidate_since: float | None = None
+        self._ld = LandDetector()  # self._landed
         self._target = self._plant.p  # position target (NED) of AUTO / POSCTL modes
         self._takeoff_alt = 0.0
+        self._takeoff_ground = 0.0  # NED z of the estimate's ground the last take-off started from (home)
         self._rtl_phase = ""
         self._rtl_alt = 0.0
         self._battery = 1.0

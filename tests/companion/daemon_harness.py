@@ -124,8 +124,20 @@ class Fleet:
         await self.until(lambda: all(self.daemons[i].sm.phase.name == name for i in ids), timeout, name)
 
     async def takeoff(self) -> None:
-        self.cmd(wire.Command.TAKEOFF, arg=self.cfg.vehicle.takeoff_altitude)
+        """Take off, and wait in HOVER for the climb to end: PX4 reports its Hold (HOVER here) up to
+        NAV_MC_ALT_RAD short of the height, and climbs on."""
+        alt = self.cfg.vehicle.takeoff_altitude
+        self.cmd(wire.Command.TAKEOFF, arg=alt)
         await self.until_phase("HOVER", 10)
+        await self.until(lambda: all(abs(self.position(d)[2] - d.ctrl.ground_z - alt) < 0.05
+                                     for d in self.daemons.values()), 10, "at the take-off height")
+
+    @staticmethod
+    def position(d):
+        """Where the swarm sees daemon ``d``'s vehicle: its mocap pose (a PX4 local frame is shifted by its
+        origin), or the vehicle's own position without one."""
+        pose = d.mocap.latest()
+        return pose.position if pose is not None else d.vehicle.state().position
 
     async def start(self, lead: float = 0.5, payload: str = "") -> float:
         epoch = start_epoch(self.cfg.T, lead, self.now())

@@ -436,8 +436,7 @@ def test_a_daemon_started_with_the_vehicle_in_the_air_holds_and_can_land_it():
         cfg = make_config()
         v = sim_vehicle(cfg, 1)
         p = v.home + np.array([0.0, 0.0, 1.0])
-        v.plant.reset(p[None], np.zeros((1, 3)))
-        v._armed, v._target = True, p  # flying, as after a daemon restart in flight
+        v.hover_at(p)  # flying, as after a daemon restart in flight
         async with Fleet(cfg, ids=[1], vehicles={1: v}) as f:
             await f.until_phase("HOLD", 3)
             assert v.state().mode.value == "hold"

@@ -706,8 +706,9 @@ def test_raw_offboard_position_and_velocity_control(raw):
         time.sleep(0.3)
         assert gcs.set_mode(6) == mavlink.MAV_RESULT_ACCEPTED
         x0 = px4.position_ned[0]
-        time.sleep(1.0)
-        assert px4.position_ned[0] - x0 == pytest.approx(1.0, abs=0.2)
+        time.sleep(2.0)
+        # the ideal body's velocity loop (P = MPC_XY_VEL_P_ACC = 1.8): 2 s - (1 - e^-3.6) / 1.8 = 1.46 m
+        assert px4.position_ned[0] - x0 == pytest.approx(1.46, abs=0.2)
         assert px4.velocity_ned[0] == pytest.approx(1.0, abs=0.05)
     finally:
         st.stop()
