@@ -217,8 +217,7 @@ class FormationController:
             self._hold_integral = np.clip(self._hold_integral + self.T * err, -HOLD_I_MAX / vc.hold_ki,
                                           HOLD_I_MAX / vc.hold_ki)
         v_sp = vc.hold_kp * err + vc.hold_ki * self._hold_integral
-        # velocity only: a hold has no feed-forward. A zero one would claim the velocity stays as it is, which
-        # a vehicle that follows the feed-forward (the ideal sim plant) takes literally after a formation
+        # velocity only: a hold has no feed-forward
         return v_sp + self._velocity_bias(v3, v_vehicle), None
 
     def idle(self) -> None:

@@ -12,6 +12,8 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from companion.frames import enu_to_ned, quat_to_matrix  # noqa: E402
+
 from .link import _ON_REQUEST_HZ, _PROTOCOL_VERSION_ID, _STREAM_DEFAULT_HZ  # noqa: E402
 from .modes import (  # noqa: E402
     _MANUAL_MODES,
@@ -446,7 +448,7 @@ class Commander:
         if fid in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_FRD):
             pos = p_in
         elif fid in (mavlink.MAV_FRAME_LOCAL_ENU, mavlink.MAV_FRAME_LOCAL_FLU):
-            pos = np.array([p_in[1], p_in[0], -p_in[2]])
+            pos = enu_to_ned(p_in)
         else:
             return
         v_in = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
@@ -456,16 +458,11 @@ class Commander:
             if cid in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_FRD):
                 vel = v_in
             elif cid in (mavlink.MAV_FRAME_LOCAL_ENU, mavlink.MAV_FRAME_LOCAL_FLU):
-                vel = np.array([v_in[1], v_in[0], -v_in[2]])
+                vel = enu_to_ned(v_in)
             elif cid == mavlink.MAV_FRAME_BODY_FRD:
-                w, x, y, z = msg.q
-                if all(math.isfinite(c) for c in (w, x, y, z)):
-                    R = np.array([
-                        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-                    ])
-                    vel = R @ v_in
+                q = np.array(msg.q, dtype=float)
+                if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0:
+                    vel = quat_to_matrix(q) @ v_in
         self._ev = _EvSample(now, pos, vel, "ODOMETRY")
 
     def _est(self) -> tuple[np.ndarray, np.ndarray]:

@@ -853,3 +853,22 @@ def test_a_transitions_actions_reach_the_vehicle_after_the_previous_transitions(
             assert f.phases() == {1: "HOLD"}
             assert v.state().mode == AutopilotMode.HOLD
     run(go())
+
+
+def test_the_hover_in_offboard_after_the_take_off_climbs_on_to_the_take_off_height():
+    """PX4 reports its Hold up to NAV_MC_ALT_RAD (0.8 m) short of the take-off height, and the daemon switches
+    to OFFBOARD then (vehicle.hover: offboard): its hover must finish the climb, not hold where PX4 said Hold."""
+    async def go():
+        cfg = make_config()
+        cfg = cfg.model_copy(update={"vehicle": cfg.vehicle.model_copy(update={"hover": "offboard",
+                                                                               "takeoff_altitude": 1.5})})
+        async with Fleet(cfg, ids=[1]) as f:
+            v = f.daemons[1].vehicle
+            f.cmd(wire.Command.TAKEOFF, arg=1.5)
+            await f.until_phase("HOVER", 10)
+            assert v.state().position[2] < 1.0  # PX4's Hold came 0.8 m short
+            await f.until(lambda: v.state().mode == AutopilotMode.OFFBOARD, 3, "offboard")
+            await asyncio.sleep(6.0)
+            assert v.state().position[2] == pytest.approx(1.5, abs=0.05)
+            assert f.daemons[1].sm.phase.name == "HOVER"
+    run(go())

@@ -772,3 +772,11 @@ def test_constructor_validates_ground_land_after():
         FlightStateMachine(ground_land_after=0.0)
     with pytest.raises(ValueError):
         FlightStateMachine(ground_land_after=math.inf)
+
+
+def test_only_the_hover_straight_after_the_take_off_is_after_takeoff():
+    sm = drive(_UP)
+    assert sm.phase == P.HOVER and sm.after_takeoff
+    assert not drive([VehicleConnected(), CmdTakeoff(1.2)]).after_takeoff  # still TAKEOFF
+    after_formation = drive(_UP + [CmdStart(T0 + 5.0), CmdHold()])
+    assert after_formation.phase == P.HOVER and not after_formation.after_takeoff
