@@ -845,3 +845,12 @@ def test_program_runs_and_exits_0_on_sigterm():
             proc.kill()
             proc.wait(5.0)
         listen.close()
+
+
+def test_raw_takeoff_climbs_above_home_where_the_estimate_reads_below_its_origin(raw):
+    """takeoff.cpp: MIS_TAKEOFF_ALT above home, which is where the estimate stood at the take-off (SIH's GNSS
+    height reads -0.3 to -0.8 m on the ground), not above the estimate's origin."""
+    px4, gcs = raw(ground_z=-0.8, params={"MIS_TAKEOFF_ALT": 1.2})
+    _takeoff(px4, gcs, 1.2)
+    time.sleep(3.0)
+    assert -px4.position_ned[2] == pytest.approx(1.2, abs=0.05)  # truth: 1.2 m above the ground
