@@ -24,6 +24,7 @@ import asyncio
 import functools
 import json
 import os
+import random
 import re
 import signal
 import socket
@@ -40,10 +41,32 @@ from companion.config import SwarmConfig
 from companion.ctl import SwarmView, plan_entry, send, start_epoch, watch
 
 
+#: Listener ports are picked at random from here: below the kernel's ephemeral range (32768 and up on Linux),
+#: where it picks the local port of every outgoing connection, so that none can take the port between the
+#: pick and the router's bind.
+LISTEN_PORTS = (20000, 32767)
+
+
+def _ephemeral_low() -> int:
+    try:
+        return int(open("/proc/sys/net/ipv4/ip_local_port_range").read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A free TCP port for a listener (a router), below the ephemeral range."""
+    low, high = LISTEN_PORTS[0], min(LISTEN_PORTS[1], _ephemeral_low() - 1)
+    rng = random.SystemRandom()
+    for _ in range(200):
+        port = rng.randint(low, high) if high > low else 0
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return s.getsockname()[1]
+    raise RuntimeError(f"no free TCP port in {low}..{high} for a listener")
 
 
 def harness_transport(data: dict, out: Path, port: int, tls: bool = True) -> dict:

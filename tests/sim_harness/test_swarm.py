@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import signal
+import socket
 import time
 
 import pytest
@@ -136,3 +137,13 @@ def test_the_daemons_run_at_the_real_time_priority_asked_for(tmp_path):
     finally:
         swarm.close()
     assert (tmp_path / "out" / "agent1.log").read_text().split() == [str(os.SCHED_FIFO), "10"]
+
+
+def test_the_harness_picks_listener_ports_below_the_ephemeral_range():
+    from sim_harness.swarm import LISTEN_PORTS, _ephemeral_low, free_port
+
+    ports = {free_port() for _ in range(20)}
+    assert all(LISTEN_PORTS[0] <= p < min(LISTEN_PORTS[1] + 1, _ephemeral_low()) for p in ports)
+    for p in ports:  # and each one is free for the router to bind
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", p))
