@@ -304,6 +304,7 @@ def test_connect_telemetry_preflight_and_no_parameter_written():
             v = vehicle(inst)
             try:
                 await connected(v, px4)
+                await until(lambda: v.state().health_ok, 3.0, "health")  # its own stream: it can come later
                 t_before = time.time()
                 s = v.state()
                 np.testing.assert_allclose(s.position, [0.0, 0.0, 0.0], atol=0.05)  # ENU, on the ground
