@@ -854,3 +854,44 @@ def test_raw_takeoff_climbs_above_home_where_the_estimate_reads_below_its_origin
     _takeoff(px4, gcs, 1.2)
     time.sleep(3.0)
     assert -px4.position_ned[2] == pytest.approx(1.2, abs=0.05)  # truth: 1.2 m above the ground
+
+
+def test_the_stand_in_and_the_sim_vehicle_take_off_and_land_alike():
+    """One emulated autopilot (companion.models.autopilot): the stand-in, stepped by hand on its own vehicle
+    tick, and the daemon's sim vehicle, stepped at the same 100 Hz, climb the same way, report Hold at the
+    same height, and land at the same speed."""
+    from companion.vehicle.base import AutopilotMode
+    from companion.vehicle.sim import SimVehicle
+
+    px4 = PX4StandIn(free_instance(), plant="ideal", local_port=0, params={"MIS_TAKEOFF_ALT": 1.5})
+    now = [0.0]
+    sim = SimVehicle(plant="ideal", T=0.01, dt=0.01, clock=lambda: now[0])
+    sim._connected = True
+    assert px4._cmd_arm_disarm((1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)) == mavlink.MAV_RESULT_ACCEPTED
+    assert px4._cmd_takeoff((math.nan,) * 7) == mavlink.MAV_RESULT_ACCEPTED
+    asyncio.run(sim.arm())
+    asyncio.run(sim.takeoff(1.5))
+    hold_at = {}
+    for k in range(1, 1201):  # 6 s of take-off, then 6 s of landing
+        now[0] = k * 0.01
+        if k == 600:
+            assert px4._mode_cmd("AUTO_LAND") == mavlink.MAV_RESULT_ACCEPTED
+            asyncio.run(sim.land())
+        px4._tick(now[0])
+        sim._step()
+        z_px4, z_sim = -px4.position_ned[2], sim.state().position[2]
+        assert z_px4 == pytest.approx(z_sim, abs=0.02), k
+        if px4.mode == "AUTO_LOITER":
+            hold_at.setdefault("px4", z_px4)
+        if sim.state().mode == AutopilotMode.HOLD:
+            hold_at.setdefault("sim", z_sim)
+        if k == 599:
+            assert z_sim == pytest.approx(1.5, abs=0.02)
+        if k == 750:  # descending at MPC_LAND_SPEED
+            assert -px4.velocity_ned[2] == pytest.approx(-0.7, abs=0.01)
+            assert sim.state().velocity[2] == pytest.approx(-0.7, abs=0.01)
+    # both report Hold once 0.8 m (NAV_MC_ALT_RAD) short of the 1.5 m
+    assert hold_at["px4"] == pytest.approx(hold_at["sim"], abs=0.02)
+    assert hold_at["sim"] == pytest.approx(0.7, abs=0.03)
+    # landed, and disarmed LNDMC_TRIG_TIME + COM_DISARM_LAND (3 s) after the touchdown, both
+    assert not px4.armed and not sim.state().armed
