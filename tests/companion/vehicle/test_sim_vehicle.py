@@ -45,6 +45,13 @@ async def _climb_rate(v, clock) -> float:
     return v.state().velocity[2]
 
 
+async def _airborne(v, height: float) -> None:
+    """Armed, taken off to ``height`` and settled there (5 s)."""
+    await v.arm()
+    await v.takeoff(height)
+    await asyncio.sleep(5.0)
+
+
 def test_the_sim_vehicle_climbs_at_px4s_takeoff_speed():
     assert _fly(_climb_rate) == pytest.approx(1.5, abs=0.02)  # MPC_TKO_SPEED
 
@@ -65,9 +72,7 @@ def test_the_sim_vehicle_reports_hold_within_nav_mc_alt_rad_and_climbs_on_to_the
 
 def test_the_sim_vehicle_lands_and_disarms_com_disarm_land_after_touchdown():
     async def script(v, clock):
-        await v.arm()
-        await v.takeoff(1.0)
-        await asyncio.sleep(5.0)
+        await _airborne(v, 1.0)
         await v.land()
         await _until(lambda: v.state().position[2] < 0.001, 10, clock)
         touchdown = clock()
@@ -98,9 +103,7 @@ def test_the_sim_vehicle_refuses_an_unknown_autopilot_parameter_by_name():
 
 def test_a_killed_sim_vehicle_falls_to_the_ground_and_stays_disarmed():
     async def script(v, clock):
-        await v.arm()
-        await v.takeoff(2.0)
-        await asyncio.sleep(5.0)
+        await _airborne(v, 2.0)
         await v.kill()
         await asyncio.sleep(1.0)
         return v.state()
