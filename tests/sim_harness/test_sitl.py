@@ -101,11 +101,14 @@ def test_four_sih_instances_fly_the_mocap_path_mission(tmp_path):
     cfg = load_config(SITL_EXAMPLE)
     s = sitl.run(cfg, tmp_path / "sitl", 40.0, make_figures=False)
     assert s["ok"], json.dumps({k: s.get(k) for k in ("error", "failsafes", "exit_codes")})
-    # what stock SIH gave in 5 runs (README): hover 0.038-0.084 m rms (median 0.048), Df mean 0.83-0.95
-    assert all(w < 0.12 for w in s["hover_wander_rms_m"].values()), s["hover_wander_rms_m"]
-    assert np.median(list(s["hover_wander_rms_m"].values())) < 0.07, s["hover_wander_rms_m"]
-    assert s["Df"]["mean"] < 1.5 and s["Df"]["max"] < 4.0, s["Df"]
-    assert all(n > 100 * 60 * 0.8 for n in s["samples"].values())  # the truth kept coming at ~100 Hz
+    # what stock SIH gave in 5 runs (README, 2026-12-21): hover 0.029-0.045 m rms, Df mean 0.225-0.266, max
+    # 0.35-0.61; the bounds leave room for a machine whose hypervisor takes a third of it (README: Df 0.6-0.7)
+    assert all(w < 0.10 for w in s["hover_wander_rms_m"].values()), s["hover_wander_rms_m"]
+    assert np.median(list(s["hover_wander_rms_m"].values())) < 0.06, s["hover_wander_rms_m"]
+    assert s["Df"]["mean"] < 0.8 and s["Df"]["max"] < 2.5, s["Df"]
+    # the truth kept coming at the bridge's rate through take-off, hover, 40 s of formation and landing (> 60 s)
+    rate = cfg.mocap.bridge.rate_hz
+    assert all(n > rate * 60 * 0.8 for n in s["samples"].values()), (rate, s["samples"])
 
 
 def test_the_truth_is_decoded_when_read_and_bad_or_foreign_poses_are_left_out():
