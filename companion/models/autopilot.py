@@ -11,6 +11,7 @@ local origin, which lies on the ground (z = 0; the ground stops anything below i
 * :func:`limit_velocity`, :func:`position_control`: PositionControl's limits and position loop;
 * :func:`takeoff_control`, :func:`land_control`, :func:`hold_control`: the velocity setpoints of
   PX4's auto modes (Takeoff, Land, Hold/Position), and when a take-off counts as reached;
+  :func:`offboard_flies`: when an offboard setpoint lifts a vehicle off the ground;
 * :class:`LandDetector` and :func:`auto_disarm`: MulticopterLandDetector, coarsely, and
   Commander's auto-disarm after landing (COM_DISARM_LAND) or before take-off (COM_DISARM_PRFLT).
 
@@ -214,6 +215,12 @@ def takeoff_control(p: np.ndarray, target: np.ndarray, prm: Mapping[str, float],
     if 0 < tko < acc_rad:
         acc_rad = tko / 2.0
     return v, bool(ground - p[2] > tko - acc_rad)
+
+
+def offboard_flies(landed: bool, v_sp: np.ndarray, a_ff: np.ndarray | None) -> bool:
+    """Whether an offboard setpoint flies the vehicle: in the air always; on the ground only once it asks to
+    climb (velocity up faster than 5 cm/s, or an upward feed-forward over 0.1 m/s^2); else it rests there."""
+    return not landed or v_sp[2] < -0.05 or (a_ff is not None and a_ff[2] < -0.1)
 
 
 def land_control(p: np.ndarray, target: np.ndarray, prm: Mapping[str, float]) -> np.ndarray:

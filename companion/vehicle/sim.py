@@ -77,7 +77,6 @@ class SimVehicle(Vehicle):
         self._ld = ap.LandDetector(clock())
         self._target = np.zeros(3)  # NED, of TAKEOFF / HOLD / LAND / MANUAL
         self._sp_v = np.zeros(3)  # ENU, as sent
-        self._sp_a: np.ndarray | None = None
         self._sp_ned: tuple[np.ndarray, np.ndarray | None] = (np.zeros(3), None)
         self._sp_time = -np.inf
         self.setpoints_received = 0
@@ -126,7 +125,7 @@ class SimVehicle(Vehicle):
         a = None if acceleration is None else np.asarray(acceleration, dtype=float).reshape(3)
         ned = (enu_to_ned(v), None if a is None else enu_to_ned(a))
         with self._lock:
-            self._sp_v, self._sp_a, self._sp_time = v.copy(), None if a is None else a.copy(), self.clock()
+            self._sp_v, self._sp_time = v.copy(), self.clock()
             self._sp_ned = ned
             self.setpoints_received += 1
 
@@ -224,7 +223,7 @@ class SimVehicle(Vehicle):
         mode, prm = self._mode, self.prm
         if mode == AutopilotMode.OFFBOARD:
             v_sp, a_ff = self._sp_ned
-            return v_sp, a_ff, not self._ld.landed or v_sp[2] < -0.05 or (a_ff is not None and a_ff[2] < -0.1)
+            return v_sp, a_ff, ap.offboard_flies(self._ld.landed, v_sp, a_ff)
         if mode == AutopilotMode.TAKEOFF:
             v, reached = ap.takeoff_control(p, self._target, prm)
             if reached:  # the navigator switches to Hold, which climbs on to the take-off point

@@ -13,6 +13,7 @@ from companion.models.autopilot import (
     hold_control,
     land_control,
     limit_velocity,
+    offboard_flies,
     position_control,
     takeoff_control,
 )
@@ -124,8 +125,7 @@ class Controllers:
         a = np.array([x if math.isfinite(x) else 0.0 for x in sp.acceleration])
         a_ff = a if np.any(np.isfinite(sp.acceleration)) else None
         limit_velocity(v_sp, pr["MPC_XY_VEL_MAX"], pr["MPC_Z_VEL_MAX_UP"], pr["MPC_Z_VEL_MAX_DN"])
-        wants_up = v_sp[2] < -0.05 or (a_ff is not None and a_ff[2] < -0.1)
-        return v_sp, a_ff, (not self._landed) or wants_up
+        return v_sp, a_ff, offboard_flies(self._landed, v_sp, a_ff)
 
     def _rtl_return_alt(self, p: np.ndarray) -> float:
         """rtl.cpp: RTL_RETURN_ALT above home, lower inside RTL_MIN_DIST (RTL_CONE_ANG cone), never below now."""

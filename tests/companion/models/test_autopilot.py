@@ -179,3 +179,11 @@ def test_auto_disarm_is_off_with_a_zero_time():
     prm = {**PRM, "COM_DISARM_LAND": 0.0, "COM_DISARM_PRFLT": 0.0}
     assert ap.auto_disarm(1e6, 0.0, 0.0, True, prm) is None
     assert ap.auto_disarm(1e6, 0.0, 0.0, False, prm) is None
+
+
+def test_an_offboard_setpoint_lifts_a_landed_vehicle_only_when_it_asks_to_climb():
+    assert not ap.offboard_flies(True, np.zeros(3), None)
+    assert not ap.offboard_flies(True, np.array([1.0, 0.0, -0.04]), np.zeros(3))
+    assert ap.offboard_flies(True, np.array([0.0, 0.0, -0.06]), None)
+    assert ap.offboard_flies(True, np.zeros(3), np.array([0.0, 0.0, -0.2]))
+    assert ap.offboard_flies(False, np.zeros(3), None)  # in the air: always
