@@ -238,12 +238,19 @@ def land_control(p: np.ndarray, target: np.ndarray, prm: Mapping[str, float]) ->
 class LandDetector:
     """MulticopterLandDetector, coarsely: airborne above :data:`AIRBORNE_HEIGHT` (or sinking below the
     ground while armed); landed once near the ground and still for LNDMC_TRIG_TIME (at once with the motors
-    off). ``landed_since``: when it last landed."""
+    off). ``landed_since``: when it last landed. It also keeps what Commander's auto-disarm needs: when the
+    vehicle was armed (:meth:`armed`) and whether it has taken off since (``taken_off``)."""
 
     def __init__(self, now: float = 0.0):
         self.landed = True
         self.landed_since = now
         self.candidate_since: float | None = None
+        self.armed_at = 0.0
+        self.taken_off = False
+
+    def armed(self, now: float) -> None:
+        """The vehicle was armed at ``now``: no take-off since, and a landing candidate starts afresh."""
+        self.armed_at, self.taken_off, self.candidate_since = now, False, None
 
     def update(self, now: float, p: np.ndarray, v: np.ndarray, armed: bool, trig_time: float) -> str | None:
         """One detector step: ``"takeoff"`` or ``"landed"`` when the state changes, else None. ``trig_time``:
@@ -252,6 +259,7 @@ class LandDetector:
             if -p[2] > AIRBORNE_HEIGHT or (armed and v[2] < -0.2):
                 self.landed = False
                 self.candidate_since = None
+                self.taken_off = self.taken_off or armed
                 return "takeoff"
             return None
         near_ground = -p[2] < AIRBORNE_HEIGHT and abs(v[2]) < 0.3 and math.hypot(v[0], v[1]) < 0.5
@@ -265,6 +273,12 @@ class LandDetector:
             self.landed_since = now
             return "landed"
         return None
+
+    def disarm_due(self, now: float, prm: Mapping[str, float]) -> str | None:
+        """For an armed vehicle: the reason Commander auto-disarms it now (:func:`auto_disarm`), else None."""
+        if not self.landed:
+            return None
+        return auto_disarm(now, self.landed_since, self.armed_at, self.taken_off, prm)
 
 
 def auto_disarm(now: float, landed_since: float, armed_at: float, taken_off: bool,

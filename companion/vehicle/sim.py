@@ -69,8 +69,6 @@ class SimVehicle(Vehicle):
         self._lock = threading.Lock()
         self._mode = AutopilotMode.UNKNOWN
         self._armed = False
-        self._armed_at = 0.0
-        self._taken_off = False  # since arming (COM_DISARM_PRFLT / COM_DISARM_LAND)
         self._connected = False
         self._link = True
         self._killed = False
@@ -106,8 +104,8 @@ class SimVehicle(Vehicle):
             raise VehicleError("arm refused: the vehicle was killed")
         with self._lock:
             if not self._armed:
-                self._armed, self._armed_at, self._taken_off = True, self.clock(), False
-                self._ld.candidate_since = None
+                self._armed = True
+                self._ld.armed(self.clock())
 
     async def takeoff(self, altitude: float) -> None:
         self._check_link("takeoff")
@@ -183,8 +181,8 @@ class SimVehicle(Vehicle):
         ned = enu_to_ned(np.asarray(position, dtype=float) - self.home)
         with self._lock:
             self.body.reset(ned, np.zeros(3))
-            self._armed, self._taken_off, self._target = True, True, ned.copy()
-            self._ld.landed = ned[2] > -ap.AIRBORNE_HEIGHT
+            self._armed, self._target = True, ned.copy()
+            self._ld.landed, self._ld.taken_off = ned[2] > -ap.AIRBORNE_HEIGHT, True
             self._mode = AutopilotMode.HOLD
 
     @property
@@ -250,11 +248,8 @@ class SimVehicle(Vehicle):
                     body.step(v_sp, a_ff)
                 else:
                     body.hold_on_ground()  # armed on the ground, idle
-            event = self._ld.update(now, body.p, body.v, self._armed, self.prm["LNDMC_TRIG_TIME"] if self._armed else 0.0)
-            if event == "takeoff" and self._armed:
-                self._taken_off = True
-            if self._armed and self._ld.landed and ap.auto_disarm(now, self._ld.landed_since, self._armed_at,
-                                                                   self._taken_off, self.prm):
+            self._ld.update(now, body.p, body.v, self._armed, self.prm["LNDMC_TRIG_TIME"] if self._armed else 0.0)
+            if self._armed and self._ld.disarm_due(now, self.prm):
                 self._armed = False
                 if self._mode == AutopilotMode.LAND:
                     self._mode = AutopilotMode.HOLD

@@ -288,10 +288,8 @@ class Commander:
         if not ok:
             return False, why
         self._armed = True
-        self._armed_at = now
-        self._taken_off_since_arming = False
         self._arming_time_utc = int(time.time() * 1e6)
-        self._ld.candidate_since = None
+        self._ld.armed(now)
         if self._nav_state in ("AUTO_LOITER", "POSCTL", "ALTCTL"):
             self._target = self._plant.p
         self._statustext(mavlink.MAV_SEVERITY_INFO, "Armed by external command")

@@ -9,7 +9,6 @@ import time
 import numpy as np
 
 from companion.models.autopilot import (
-    auto_disarm,
     hold_control,
     land_control,
     limit_velocity,
@@ -177,15 +176,13 @@ class Controllers:
         event = self._ld.update(now, self._plant.p, self._plant.v, self._armed,
                                 self._params["LNDMC_TRIG_TIME"] if motors else 0.0)
         if event == "takeoff" and self._armed:
-            self._taken_off_since_arming = True
             self._takeoff_time_utc = int(time.time() * 1e6)
         elif event == "landed" and self._motors_off:
             self._armed = False
             self._motors_off = False
-        if self._armed and self._landed:
-            why = auto_disarm(now, self._ld.landed_since, self._armed_at, self._taken_off_since_arming, self._params)
-            if why:
-                self._disarm(why)
+        why = self._ld.disarm_due(now, self._params) if self._armed else None
+        if why:
+            self._disarm(why)
 
     @property
     def _landed(self) -> bool:

@@ -144,8 +144,6 @@ class PX4StandIn(Link, Commander, Controllers, Parameters):
         self._armable = bool(armable)
         self._rc = bool(rc)
         self._armed = False
-        self._armed_at = 0.0
-        self._taken_off_since_arming = False
         self._motors_off = False  # flight termination / kill in air
         self._user_mode = "AUTO_LOITER"  # Commander: Hold once position is valid and no mode was chosen
         self._nav_state = "AUTO_LOITER"

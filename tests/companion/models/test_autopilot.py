@@ -187,3 +187,17 @@ def test_an_offboard_setpoint_lifts_a_landed_vehicle_only_when_it_asks_to_climb(
     assert ap.offboard_flies(True, np.array([0.0, 0.0, -0.06]), None)
     assert ap.offboard_flies(True, np.zeros(3), np.array([0.0, 0.0, -0.2]))
     assert ap.offboard_flies(False, np.zeros(3), None)  # in the air: always
+
+
+def test_the_land_detector_keeps_what_auto_disarm_needs_since_arming():
+    ld = ap.LandDetector()
+    ld.armed(5.0)
+    assert ld.disarm_due(15.0, PRM) == "auto preflight disarming"  # 10 s armed, never took off
+    ld.update(16.0, np.array([0.0, 0.0, -1.0]), np.zeros(3), True, 1.0)  # takes off
+    assert ld.taken_off and ld.disarm_due(17.0, PRM) is None  # in the air
+    ld.update(20.0, np.zeros(3), np.zeros(3), True, 1.0)
+    ld.update(21.0, np.zeros(3), np.zeros(3), True, 1.0)  # landed at 21
+    assert ld.disarm_due(22.9, PRM) is None
+    assert ld.disarm_due(23.0, PRM) == "auto disarm on land"
+    ld.armed(30.0)  # armed again: no take-off since
+    assert not ld.taken_off
