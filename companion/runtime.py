@@ -28,10 +28,29 @@ from . import drivers, security
 from . import keys as K
 from . import statemachine as S
 from .actions import Watchdog
+from .ratelimit import RateLimiter
 from .telemetry import Telemetry
 from .vehicle import faults as sim_faults
 
 log = logging.getLogger("companion")
+
+
+class ForwardGate:
+    """Which mocap poses go on to the autopilot: at most ``hz`` a second on average, by the poses' own
+    measurement times. A token bucket with one pose of slack, so that poses coming at ``hz`` with jitter
+    (SITL's 50 Hz truth arrives 16-24 ms apart) all pass; a fixed minimum gap between poses passed only
+    33 of them a second there. A clock that steps back starts afresh."""
+
+    def __init__(self, hz: float):
+        self.hz = float(hz)
+        self._bucket = RateLimiter(self.hz, 2.0, max_keys=1)
+        self._last = -math.inf
+
+    def allow(self, t: float) -> bool:
+        if t < self._last:
+            self._bucket = RateLimiter(self.hz, 2.0, max_keys=1)
+        self._last = t
+        return self._bucket.allow(None, t)
 
 
 async def open_drivers(d) -> None:
@@ -46,14 +65,11 @@ async def open_drivers(d) -> None:
         d.vehicle = drivers.make_vehicle(cfg, d.id, home, d.now)
     if d.mocap is None:
         forward = None if cfg.vehicle.mocap_forward == "none" else d.vehicle.forward_mocap
-        gap = 0.9 / cfg.vehicle.mocap_forward_hz  # at most mocap_forward_hz, with room for the poses' jitter
-        last = [-math.inf]
+        gate = ForwardGate(cfg.vehicle.mocap_forward_hz)
 
         def on_pose(pose) -> None:  # every pose, at the mocap rate, into the velocity fit (the tick sees the newest)
             d.estimator.update(pose.meas_time, pose.position)
-            dt = pose.meas_time - last[0]
-            if forward is not None and (dt >= gap or dt < 0):  # (a clock stepped back starts afresh)
-                last[0] = pose.meas_time
+            if forward is not None and gate.allow(pose.meas_time):
                 forward(pose)
 
         d.mocap = drivers.make_mocap(cfg, d.id, d.vehicle, d.transport, d.drops, d.now, on_pose)

@@ -819,7 +819,7 @@ def test_mocap_poses_reach_the_autopilot_at_most_at_mocap_forward_hz_and_the_est
                                position=(0.0, 0.0, 0.1 + 0.001 * n), quaternion=(1.0, 0.0, 0.0, 0.0))
                 f.ground.publish(keys.mocap(f.prefix, 1), m.encode())
             await f.until(lambda: d.mocap.received == 100, 5, "every pose")
-            assert Counting.forwarded == 50
+            assert 50 <= Counting.forwarded <= 51  # 50 a second, and ForwardGate's one pose of slack
             assert d.estimator.velocity()[2] == pytest.approx(0.1, abs=0.01)  # the fit over every pose: 1 mm / 10 ms
     run(go())
 

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import gc
 
-from companion.runtime import GcPauses
+import numpy as np
+
+from companion.runtime import ForwardGate, GcPauses
 
 
 def test_gc_pauses_counts_each_collection_and_its_longest_pause():
@@ -68,3 +70,24 @@ def test_with_subscribe_neighbours_an_agent_measures_its_neighbours_clocks_and_a
     assert cfg.n == 4
     assert clock_peers(cfg, 1, Ctrl([2], [2])) == [2, 3, 4]  # made up to three by the lowest ids
     assert clock_peers(cfg, 3, Ctrl([4], [2])) == [1, 2, 4]
+
+
+def test_forward_gate_passes_every_pose_at_its_rate_despite_jitter():
+    rng = np.random.default_rng(1)
+    t = np.arange(500) * 0.02 + rng.uniform(-0.004, 0.004, 500)  # 50 Hz, 16-24 ms apart (SITL's truth)
+    gate = ForwardGate(50.0)
+    assert sum(gate.allow(float(x)) for x in t) == 500
+
+
+def test_forward_gate_halves_poses_at_twice_its_rate():
+    gate = ForwardGate(50.0)
+    passed = [gate.allow(n * 0.01) for n in range(1000)]  # 10 s of 100 Hz poses
+    assert 500 <= sum(passed) <= 502  # 50 a second, plus the bucket's one pose of slack
+    assert not any(a and b for a, b in zip(passed[10:], passed[11:]))  # never two 10 ms apart once settled
+
+
+def test_forward_gate_starts_afresh_when_the_clock_steps_back():
+    gate = ForwardGate(50.0)
+    for n in range(100):
+        gate.allow(100.0 + n * 0.02)
+    assert gate.allow(50.0) and gate.allow(50.02)  # not held until the clock is back at 102 s
