@@ -65,7 +65,14 @@ MOCAP_PARAMS: dict[str, float] = {
     "EKF2_MAG_TYPE": 5,  # no magnetometer fusion (vision yaw)
     "EKF2_BARO_CTRL": 0,
     "EKF2_EV_DELAY": 5,  # ms: the bridge -> daemon -> MAVLink latency measured here (README)
-    "EKF2_EVP_NOISE": 0.02,  # m: a mocap pose is good to ~1 cm (the truth's lat/lon resolution), not the 0.1 default
+    "EKF2_EVP_NOISE": 0.01,  # m: the bridge's de-quantized truth is good to ~1 mm; 0.01 is the parameter's minimum
+    # SIH's simulated IMU noise (simulator_sih/sih.cpp, armed: accelerometer std 0.5 / 1.7 / 1.4 m/s^2, gyro
+    # 0.14 / 0.07 / 0.03 rad/s per body axis, at 250 Hz) is 3-10 times what EKF2's defaults (0.35, 0.015) assume:
+    # at EKF2's 100 Hz that is about 1.0 m/s^2 and 0.1 rad/s, the parameters' maxima. With the defaults EKF2
+    # trusted its IMU over the vision and its velocity estimate was 0.12-0.13 m/s rms off the mocap's (0.09-0.10
+    # with these; README, SITL)
+    "EKF2_ACC_NOISE": 1.0,
+    "EKF2_GYR_NOISE": 0.1,
     "EKF2_EVA_NOISE": 0.05,  # rad
     "IMU_GYRO_CAL_EN": 0,  # a SITL timer race froze one instance's sensors at arming
     "COM_RC_IN_MODE": 4,  # no RC in SITL
