@@ -38,17 +38,20 @@ log = logging.getLogger("companion")
 class ForwardGate:
     """Which mocap poses go on to the autopilot: at most ``hz`` a second on average, by the poses' own
     measurement times. A token bucket with one pose of slack, so that poses coming at ``hz`` with jitter
-    (SITL's 50 Hz truth arrives 16-24 ms apart) all pass; a fixed minimum gap between poses passed only
-    33 of them a second there. A clock that steps back starts afresh."""
+    (SITL's 50 Hz truth arrives 16-24 ms apart) all pass; a fixed 18 ms minimum gap between poses passed
+    only 43 of them a second there. A clock that steps back starts afresh."""
 
     def __init__(self, hz: float):
         self.hz = float(hz)
-        self._bucket = RateLimiter(self.hz, 2.0, max_keys=1)
         self._last = -math.inf
+        self._restart()
+
+    def _restart(self) -> None:
+        self._bucket = RateLimiter(self.hz, 2.0, max_keys=1)
 
     def allow(self, t: float) -> bool:
         if t < self._last:
-            self._bucket = RateLimiter(self.hz, 2.0, max_keys=1)
+            self._restart()
         self._last = t
         return self._bucket.allow(None, t)
 

@@ -69,7 +69,7 @@ MOCAP_PARAMS: dict[str, float] = {
     # SIH's simulated IMU noise (simulator_sih/sih.cpp, armed: accelerometer std 0.5 / 1.7 / 1.4 m/s^2, gyro
     # 0.14 / 0.07 / 0.03 rad/s per body axis, at 250 Hz) is 3-10 times what EKF2's defaults (0.35, 0.015) assume:
     # at EKF2's 100 Hz that is about 1.0 m/s^2 and 0.1 rad/s, the parameters' maxima. With the defaults EKF2
-    # trusted its IMU over the vision and its velocity estimate was 0.12-0.13 m/s rms off the mocap's (0.09-0.10
+    # trusted its IMU over the vision and its velocity estimate was 0.12-0.13 m/s rms off the mocap's (0.08-0.10
     # with these; README, SITL)
     "EKF2_ACC_NOISE": 1.0,
     "EKF2_GYR_NOISE": 0.1,
