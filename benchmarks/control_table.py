@@ -50,14 +50,14 @@ def main() -> None:
     args = ap.parse_args()
     fields = yaml.safe_load(Path(args.plant).read_text()) if args.plant else {}
     params = MultirotorParams(**fields)
-    tracking = Tracking.for_vehicle(params.vel_d_acc, params.attitude_time_constant, kp=1.0, ki=0.0,
-                                    shift=0.0125)
+    tracking = Tracking.for_vehicle(params.vel_d_acc, params.attitude_time_constant, drag=params.drag, kp=1.0,
+                                    ki=0.0, shift=0.0125)
     rows = {}
     for label, g in GAINS.items():
         rows[f"direct, {label}"] = [df_last10(params, w, g, "direct", None) for w in OMEGAS]
         rows[f"reference, {label}"] = [df_last10(params, w, g, "reference", tracking) for w in OMEGAS]
     print(f"plant: {args.plant or 'stock'}; reference tracking ff {tracking.ff:.2f}, jerk {tracking.jerk:.2f} s, "
-          f"kp {tracking.kp:g}, shift {tracking.shift:g} s")
+          f"drag {tracking.drag:.2f} 1/s, kp {tracking.kp:g}, shift {tracking.shift:g} s")
     print("| mode, gains | " + " | ".join(f"w = {w}" for w in OMEGAS) + " |")
     print("|---|" + "---|" * len(OMEGAS))
     print("| target | " + " | ".join(f"<= {TARGET[w]}" for w in OMEGAS) + " |")

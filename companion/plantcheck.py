@@ -27,7 +27,7 @@ def load_plant(spec: str, cfg) -> tuple[MultirotorParams, str]:
 
     if spec == "realistic":
         return MultirotorParams(), "realistic (stock PX4 v1.16 MultirotorParams)"
-    if spec == "config":
+    if spec == "config" and cfg is not None:
         return cfg.sim.realistic, "config (the config's sim.realistic)"
     path = Path(spec)
     if not path.is_file():

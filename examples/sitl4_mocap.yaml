@@ -67,7 +67,8 @@ control:                 # protocol (5) on an internal reference the vehicle tra
   ki: 0.0
   ff: 1.2
   jerk: 0.15
-  shift: 0.4             # s: PX4 SITL trailed the reference by 0.45 s (0.22-0.25 m at 0.5 m/s) without it
+  drag: 1.0              # 1/s: SIH's airframe drag, SIH_KDV / SIH_MASS = 1.0 N/(m/s) / 1 kg, paid as feed-forward
+  shift: 0.0125          # s: half a sample; the 0.45 s PX4 trailed by without drag feed-forward was the drag
 
 mocap:
   driver: zenoh

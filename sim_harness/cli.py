@@ -226,26 +226,38 @@ def cmd_fit(args) -> int:
 
     from companion.record import RecordError
 
-    from .fit import FITTED, FitError, fit
+    from .fit import GAINS, FitError, fit
+    from .plants import MultirotorParams
 
     missing = [p for p in args.records if not Path(p).is_file()]
     if missing:
         print(f"sim-harness: error: no such record: {missing[0]}", file=sys.stderr)
         return 2
     try:
-        res = fit(args.records, window=args.window, max_delay=args.max_delay)
+        base = None
+        if args.base:
+            from companion.plantcheck import PlantError, load_plant
+            try:
+                base = load_plant(args.base, None)[0].model_copy(update={"mocap_noise_std": 0.0,
+                                                                         "velocity_noise_std": 0.0})
+            except PlantError as exc:
+                print(f"sim-harness: error: {exc}", file=sys.stderr)
+                return 2
+        res = fit(args.records, window=args.window, max_delay=args.max_delay, base=base,
+                  free_gains=args.free_gains)
     except (FitError, RecordError) as exc:
         print(f"sim-harness: error: {exc}", file=sys.stderr)
         return 2
     print("\n".join(res.lines()))
     p = res.params
     print(f"control (reference mode, (R2) inverting this vehicle): ff: {1 + p.vel_d_acc:.2f}, "
-          f"jerk: {p.attitude_time_constant:.2f}")
+          f"jerk: {p.attitude_time_constant:.2f}, drag: {p.drag:.2f}")
     if args.out:
-        fields = {name: round(float(getattr(p, name)), 4) for name in FITTED}
+        fields = {name: round(float(getattr(p, name)), 4) for name in (*GAINS, *res.names) if
+                  name in res.names or getattr(p, name) != getattr(MultirotorParams(), name)}
         Path(args.out).write_text(
             f"# sim-harness fit of {len(args.records)} record(s): position rms {res.rms * 100:.1f} cm over "
-            f"{res.windows} windows of {args.window:g} s (stock parameters: {res.rms_default * 100:.1f} cm)\n"
+            f"{res.windows} windows of {args.window:g} s (base parameters: {res.rms_default * 100:.1f} cm)\n"
             + yaml.safe_dump(fields, sort_keys=False), encoding="utf-8")
         print(f"wrote {args.out} (use it as sim.realistic, or with companion check --plant FILE)")
     return 0
@@ -305,6 +317,11 @@ def build_parser() -> argparse.ArgumentParser:
     ft.add_argument("--window", type=float, default=2.0, metavar="S", help="seconds per fitted window (default 2)")
     ft.add_argument("--max-delay", type=int, default=3, metavar="N",
                     help="largest setpoint delay tried, ticks (default 3)")
+    ft.add_argument("--base", metavar="FILE",
+                    help="the vehicle's PX4 velocity-loop gains and limits (a YAML of MultirotorParams fields), "
+                         "held fixed; default stock PX4 v1.16")
+    ft.add_argument("--free-gains", action="store_true",
+                    help="also fit vel_p_acc, vel_d_acc, vel_i_acc (a black box; see the README)")
     ft.add_argument("--out", metavar="FILE", help="write the fitted parameters as YAML")
     ft.set_defaults(func=cmd_fit)
     pf = sub.add_parser("paper-flights", help="fly the paper's Section 5 experiments 1 and 2 with real daemons "

@@ -5,16 +5,22 @@ A record (companion/record.py) holds, per tick, the setpoint the daemon sent
 (``own.p``, at ``own.meas_time``). The fit cuts the ticks flown under our
 setpoints (HOVER and FORMATION, the autopilot in OFFBOARD) into windows of
 ``window`` seconds, starts one plant per window at the recorded position
-and velocity (central differences of the mocap positions), drives all of
-them at once (the plant is vectorised over agents) with the recorded
-setpoints, and minimises the horizontal position error over every window
-by nonlinear least squares (scipy.optimize.least_squares) in
+and velocity (a quadratic fit of the mocap positions) with PX4's velocity
+integral where it balances the drag at that velocity, drives all of them at
+once (the plant is vectorised over agents) with the recorded setpoints, and
+minimises the horizontal position error over every window by nonlinear
+least squares (scipy.optimize.least_squares) in the airframe's
 
-    attitude_time_constant, vel_p_acc, vel_d_acc, vel_i_acc
+    attitude_time_constant, drag                      (AIRFRAME, the default)
 
-for each whole-tick transport delay 0..max_delay between the setpoint and
-PX4 (the best is kept). The fit error is the rms of the position residual
-(m) over all windows, reported beside that of the stock parameters.
+with PX4's velocity-loop gains held at the vehicle's parameters (stock
+PX4 v1.16 unless ``base`` says otherwise: they are known, the airframe is
+not), or, with ``free_gains``, also in vel_p_acc, vel_d_acc, vel_i_acc (a
+black box: on SITL records it fits the windows closer and predicts the
+closed loop far worse, README), for each whole-tick transport delay
+0..max_delay between the setpoint and PX4 (the best is kept). The fit error
+is the rms of the position residual (m) over all windows, reported beside
+that of the base parameters.
 """
 
 from __future__ import annotations
@@ -29,8 +35,10 @@ from companion.record import read_record
 from .plants import Multirotor, MultirotorParams
 
 FLOWN = ("HOVER", "FORMATION")
-FITTED = ("attitude_time_constant", "vel_p_acc", "vel_d_acc", "vel_i_acc")
-BOUNDS = ([0.02, 0.3, 0.0, 0.0], [1.0, 6.0, 2.0, 3.0])
+AIRFRAME = ("attitude_time_constant", "drag")
+GAINS = ("vel_p_acc", "vel_d_acc", "vel_i_acc")
+BOUNDS = {"attitude_time_constant": (0.02, 1.0), "vel_p_acc": (0.3, 6.0), "vel_d_acc": (0.0, 2.0),
+          "vel_i_acc": (0.0, 3.0), "drag": (0.0, 5.0)}
 
 
 class FitError(ValueError):
@@ -52,6 +60,7 @@ class Segments:
 @dataclass
 class FitResult:
     params: MultirotorParams
+    names: tuple[str, ...]  # the fitted parameters
     delay_ticks: int
     rms: float            # m, position residual with the fitted parameters
     rms_default: float    # m, with the stock parameters
@@ -61,10 +70,10 @@ class FitResult:
     def lines(self) -> list[str]:
         p = self.params
         return [f"windows: {self.windows} of {self.seconds / self.windows:.1f} s ({self.seconds:.0f} s of flight)",
-                *(f"{name}: {getattr(p, name):.3f}" for name in FITTED),
+                *(f"{name}: {getattr(p, name):.3f}" for name in self.names),
                 f"setpoint delay: {self.delay_ticks} tick(s)",
                 f"fit error (position rms over each window): {self.rms * 100:.1f} cm "
-                f"(stock parameters: {self.rms_default * 100:.1f} cm)"]
+                f"(base parameters: {self.rms_default * 100:.1f} cm)"]
 
 
 def segments(paths: list[str | Path], window: float = 2.0, max_delay: int = 3) -> Segments:
@@ -119,6 +128,9 @@ def simulate_segments(seg: Segments, params: MultirotorParams, delay: int) -> np
     W, L1, _ = seg.p.shape
     plant = Multirotor(params, T=seg.T, n_agents=W, dim=2)
     plant.reset(seg.p[:, 0], seg.v0)
+    # PX4's velocity integral is not in the record: start it where it balances the drag at v0 (a vehicle
+    # flown for a while at about v0), not at zero, which would make every window start by slowing down
+    plant.set_integrator(params.drag * seg.v0)
     out = np.empty_like(seg.p)
     out[:, 0] = plant.p
     off = seg.max_delay - delay
@@ -129,28 +141,30 @@ def simulate_segments(seg: Segments, params: MultirotorParams, delay: int) -> np
 
 
 def fit(paths: list[str | Path], *, window: float = 2.0, max_delay: int = 3,
-        base: MultirotorParams | None = None) -> FitResult:
-    """Least-squares fit of FITTED (and the delay) to the records."""
+        base: MultirotorParams | None = None, free_gains: bool = False) -> FitResult:
+    """Least-squares fit of AIRFRAME (and GAINS with ``free_gains``) and the delay to the records."""
+    names = AIRFRAME + (GAINS if free_gains else ())
     from scipy.optimize import least_squares
 
     base = base or MultirotorParams(mocap_noise_std=0.0, velocity_noise_std=0.0)
     seg = segments(paths, window, max_delay)
 
     def with_x(x) -> MultirotorParams:
-        return base.model_copy(update=dict(zip(FITTED, map(float, x))))
+        return base.model_copy(update=dict(zip(names, map(float, x))))
 
     def residual(x, delay):
         return (simulate_segments(seg, with_x(x), delay) - seg.p).ravel()
 
-    x0 = np.array([getattr(base, n) for n in FITTED])
-    x0 = np.clip(x0, BOUNDS[0], BOUNDS[1])
+    lo, hi = (np.array([BOUNDS[n][b] for n in names]) for b in (0, 1))
+    start = {"drag": 0.5} if base.drag == 0 else {}  # from inside the bounds: at 0 the first step may not leave it
+    x0 = np.clip(np.array([start.get(n, getattr(base, n)) for n in names]), lo, hi)
     best = None
     for delay in range(max_delay + 1):
-        sol = least_squares(residual, x0, args=(delay,), bounds=BOUNDS, x_scale="jac", max_nfev=60)
+        sol = least_squares(residual, x0, args=(delay,), bounds=(lo, hi), x_scale="jac", max_nfev=60)
         cost = float(np.sqrt(np.mean(sol.fun ** 2)))
         if best is None or cost < best[0]:
             best = (cost, delay, sol.x)
     rms, delay, x = best
-    rms_default = float(np.sqrt(np.mean(residual(x0, 0) ** 2)))
+    rms_default = float(np.sqrt(np.mean((simulate_segments(seg, base, 0) - seg.p).ravel() ** 2)))
     W, L1, _ = seg.p.shape
-    return FitResult(with_x(x), delay, rms, rms_default, W, W * (L1 - 1) * seg.T)
+    return FitResult(with_x(x), names, delay, rms, rms_default, W, W * (L1 - 1) * seg.T)

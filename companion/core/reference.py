@@ -23,14 +23,17 @@ velocity loop runs inside; the position loop is ours, on mocap):
 
     v_sp = v_r + (lead + s) u_i + kp e_i + ki sum T e_i                 (R1)
     e_i  = p_r + s v_r + s^2 u_i / 2 - p_i
-    a_ff = ff u_i + jerk j_i                                            (R2)
+    a_ff = ff u_i + jerk j_i + drag (v_r + (s + jerk) u_i)              (R2)
 
 (R2) inverts the vehicle's velocity loop: PX4's velocity PID subtracts
 D times the measured acceleration (MPC_XY_VEL_D_ACC), so ff = 1 + D gives
 back u_i, and the attitude lag (time constant tau_a) is undone by leading
 the acceleration by its derivative, the jerk j_i = (h_ia(k+1) - h_ia(k)) / T
 of the formation (known ahead; the reference's own jerk would carry the
-neighbours' noise): jerk = tau_a. ``lead`` instead previews the velocity
+neighbours' noise): jerk = tau_a. The airframe's drag (-drag v per unit
+mass, which PX4's loop does not know of; its integral takes it out only at
+a constant velocity) is paid ahead: at the velocity being tracked, led by
+the same attitude lag, v_r(t + s + tau_a) ~ v_r + (s + tau_a) u_i. ``lead`` instead previews the velocity
 setpoint, v_r(t + lead) ~ v_r + lead u_i, for a vehicle whose loop is not
 known. ``Tracking.for_vehicle`` derives ff and jerk from a plant's
 parameters (fitted to PX4 by ``sim-harness fit``). ``shift`` s makes the
@@ -66,13 +69,15 @@ class Tracking:
     shift: float = 0.0    # s, the tracked point is r(t + shift) ~ [p_r + shift v_r + shift^2 u / 2, v_r + shift u]
     ff: float = 1.2       # acceleration feed-forward gain, 1 + MPC_XY_VEL_D_ACC
     jerk: float = 0.25    # s, jerk feed-forward, the vehicle's attitude time constant
+    drag: float = 0.0     # 1/s, drag feed-forward: the airframe's linear drag per unit mass
     anchor: float = 0.5   # m (and m/s), largest reference-vehicle gap (R3)
     i_max: float = 0.3    # m/s, the most the integral may add
 
     @classmethod
-    def for_vehicle(cls, vel_d_acc: float, attitude_time_constant: float, **kw) -> "Tracking":
-        """(R2) inverting a vehicle with velocity D gain ``vel_d_acc`` and attitude lag ``attitude_time_constant``."""
-        return cls(ff=1.0 + vel_d_acc, jerk=attitude_time_constant, **kw)
+    def for_vehicle(cls, vel_d_acc: float, attitude_time_constant: float, drag: float = 0.0, **kw) -> "Tracking":
+        """(R2) inverting a vehicle with velocity D gain ``vel_d_acc``, attitude lag ``attitude_time_constant``
+        and linear drag ``drag``."""
+        return cls(ff=1.0 + vel_d_acc, jerk=attitude_time_constant, drag=drag, **kw)
 
 
 def reference_step(p_r: np.ndarray, v_r: np.ndarray, u: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray]:
@@ -112,4 +117,4 @@ def tracking_setpoint(p_r: np.ndarray, v_r: np.ndarray, u: np.ndarray, j: np.nda
         lim = tr.i_max / tr.ki
         integral = np.clip(integral + T * err, -lim, lim)
     v_sp = v_r + (tr.lead + tr.shift) * u + tr.kp * err + tr.ki * integral
-    return v_sp, tr.ff * u + tr.jerk * j, integral
+    return v_sp, tr.ff * u + tr.jerk * j + tr.drag * (v_r + (tr.shift + tr.jerk) * u), integral

@@ -114,6 +114,16 @@ class MultirotorParams(BaseModel):
             "Calibrated so the velocity reaches 63 % of a 1 m/s step in ~0.7 s, as measured on PX4 v1.16 SITL (SIH)."
         ),
     )
+    drag: float = Field(
+        0.0,
+        ge=0,
+        le=10,
+        description=(
+            "Linear aerodynamic drag per unit mass (1/s): the airframe adds -drag * v to the acceleration, which "
+            "PX4's velocity loop does not know of (its integral takes it out only at a constant velocity). "
+            "Not a PX4 parameter. PX4 SIH: SIH_KDV / SIH_MASS = 1.0 / 1.0 (simulator_sih, sih.cpp: Fa = -KDV v)."
+        ),
+    )
     substeps: int = Field(10, ge=1, description="Fine integration steps per control period T; the PX4 controller runs once per fine step (PX4 runs at the vehicle_local_position rate, ~100-250 Hz).")
     # measurement
     mocap_noise_std: float = Field(0.0005, ge=0, description="Std (m) of the gaussian noise on measured position, per axis; 0.5 mm as the paper's OptiTrack.")
@@ -141,7 +151,9 @@ class Multirotor:
        update, vertical integral limited to +-g.
     2. The commanded acceleration a_cmd = g/hover * thrust + gravity drives a
        first-order lag a' = (a_cmd - a) / tau, integrated exactly together
-       with p and v over dt (a_cmd held).
+       with p and v over dt (a_cmd held); the airframe's linear drag
+       v' = a - drag v is added to p and v by one explicit step of dt
+       (drag dt = 0.005 at the defaults: second-order terms below 1e-5).
 
     The controller sees the true velocity (the estimator is assumed fast);
     latency and noise appear only in :meth:`measure`.
@@ -189,6 +201,13 @@ class Multirotor:
         self.fine_steps = 0
         self._hist_p = [self._p.copy()]
         self._hist_v = [self._v.copy()]
+
+    def set_integrator(self, value) -> None:
+        """Set the velocity-PID integral (m/s^2, shape (N, D)), e.g. to what balances a known drag."""
+        value = np.asarray(value, dtype=float)
+        if value.shape != (self.n, self.dim):
+            raise ValueError(f"integrator must have shape {(self.n, self.dim)}, got {value.shape}")
+        self._vel_int = self._to_ned(value)
 
     @property
     def t(self) -> float:
@@ -369,12 +388,25 @@ class Multirotor:
             self._p = p + v * dt + 0.5 * a_cmd * dt**2
             self._v = v + a_cmd * dt
             self._a = a_cmd.copy()
+            self._drag(v)
             return
         e = math.exp(-dt / tau)
         d = a - a_cmd
         self._p = p + v * dt + 0.5 * a_cmd * dt**2 + d * tau * (dt - tau * (1.0 - e))
         self._v = v + a_cmd * dt + d * tau * (1.0 - e)
         self._a = a_cmd + d * e
+        self._drag(v)
+
+    def _drag(self, v: np.ndarray) -> None:
+        """The airframe's drag over dt from the velocity at the step's start: v' = a - drag v."""
+        kd = self.params.drag
+        if kd > 0.0:
+            dt = self.dt
+            if self.dim == 2:
+                v = v.copy()
+                v[:, 2] = 0.0
+            self._p = self._p - (0.5 * kd * dt * dt) * v
+            self._v = self._v - (kd * dt) * v
 
     # -- measurement ------------------------------------------------------
 
@@ -437,7 +469,8 @@ class AxisModel:
         vdot'  = alpha (v - v_prev) / dt + (1 - alpha) vdot,   v_prev' = v
         a_cmd  = a_ff + P (v_sp - v) + integrator - D vdot'
         integrator' = integrator + I dt (v_sp - v)
-        [p, v, a]'  = exact solution over dt of p' = v, v' = a, a' = (a_cmd - a) / tau
+        [p, v, a]'  = exact solution over dt of p' = v, v' = a, a' = (a_cmd - a) / tau,
+                      then p' -= drag dt^2 v / 2, v' -= drag dt v (the airframe's drag)
 
     i.e. x' = F x + G w; one period is ``substeps`` of them. Linear because
     nothing saturates: the velocity setpoint is inside ``vel_max``, the
@@ -509,6 +542,9 @@ def linear_axis(params: MultirotorParams | None = None, T: float = 0.02, vertica
         c_p, c_v = tau * (dt - tau * (1.0 - e)), tau * (1.0 - e)
         M = np.array([[1.0, dt, c_p], [0.0, 1.0, c_v], [0.0, 0.0, e]])
         m = np.array([0.5 * dt * dt - c_p, dt - c_v, 1.0 - e])
+    # the airframe's drag, one explicit step as Multirotor._drag: p -= drag dt^2 / 2 v, v -= drag dt v
+    M[0, 1] -= 0.5 * pr.drag * dt * dt
+    M[1, 1] -= pr.drag * dt
     F = np.zeros((6, 6))
     G = np.zeros((6, 2))
     F[:3, :3] = M

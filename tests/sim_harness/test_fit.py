@@ -9,7 +9,8 @@ from sim_harness.fit import FitError, fit
 from sim_harness.plants import Multirotor, MultirotorParams
 
 T = 0.05
-TRUE = dict(attitude_time_constant=0.15, vel_p_acc=1.2, vel_d_acc=0.5, vel_i_acc=0.2)
+TRUE = dict(attitude_time_constant=0.15, vel_p_acc=1.2, vel_d_acc=0.5, vel_i_acc=0.2)  # a black box
+AIRFRAME = dict(attitude_time_constant=0.1, drag=0.8)  # on stock PX4 gains
 
 
 def _record(path, params: MultirotorParams, seconds: float = 40.0, mode: str = "FORMATION", seed: int = 1):
@@ -35,9 +36,21 @@ def _record(path, params: MultirotorParams, seconds: float = 40.0, mode: str = "
     return path
 
 
-def test_fit_recovers_the_parameters_that_made_the_record(tmp_path):
-    params = MultirotorParams(mocap_noise_std=0.0, velocity_noise_std=0.0, mocap_latency=0.0, **TRUE)
+def test_fit_recovers_the_airframes_drag_and_lag_on_stock_gains(tmp_path):
+    params = MultirotorParams(mocap_noise_std=0.0, velocity_noise_std=0.0, mocap_latency=0.0, **AIRFRAME)
     res = fit([_record(tmp_path / "a.mcap", params)], max_delay=0)
+    assert res.names == ("attitude_time_constant", "drag")
+    assert res.params.drag == pytest.approx(AIRFRAME["drag"], rel=0.1)
+    # each window starts the attitude lag at rest, so the lag is the weaker identified of the two
+    assert res.params.attitude_time_constant == pytest.approx(AIRFRAME["attitude_time_constant"], abs=0.08)
+    assert (res.params.vel_p_acc, res.params.vel_i_acc) == (1.8, 0.4)  # PX4's gains are held
+    # a window's start (lag at rest, integral at the drag's balance) is not the record's: ~5 cm on a noiseless one
+    assert res.rms < 0.06 and res.rms_default > 1.3 * res.rms
+
+
+def test_fit_with_free_gains_recovers_the_black_box_that_made_the_record(tmp_path):
+    params = MultirotorParams(mocap_noise_std=0.0, velocity_noise_std=0.0, mocap_latency=0.0, **TRUE)
+    res = fit([_record(tmp_path / "a.mcap", params)], max_delay=0, free_gains=True)
     for name in ("attitude_time_constant", "vel_p_acc", "vel_d_acc"):  # vel_i_acc is weakly identified
         value = TRUE[name]
         # each window starts the velocity integrator and the attitude lag at rest, so the fit is not exact
@@ -53,14 +66,32 @@ def test_fit_refuses_records_without_offboard_flight(tmp_path):
 
 
 def test_fit_command_prints_and_writes_the_fitted_parameters(tmp_path, capsys):
-    params = MultirotorParams(mocap_noise_std=0.0, velocity_noise_std=0.0, mocap_latency=0.0, **TRUE)
+    params = MultirotorParams(mocap_noise_std=0.0, velocity_noise_std=0.0, mocap_latency=0.0, **AIRFRAME)
     path = _record(tmp_path / "a.mcap", params, seconds=20.0)
     out = tmp_path / "plant.yaml"
     assert main(["fit", str(path), "--max-delay", "0", "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "attitude_time_constant: 0.1" in text and "fit error" in text
+    assert "drag: 0.8" in text and "fit error" in text
     fitted = MultirotorParams.model_validate(__import__("yaml").safe_load(out.read_text()))
-    assert fitted.vel_p_acc == pytest.approx(TRUE["vel_p_acc"], rel=0.15)
+    assert fitted.drag == pytest.approx(AIRFRAME["drag"], rel=0.1)
+
+
+def test_fit_command_holds_the_gains_of_a_base_file(tmp_path, capsys):
+    params = MultirotorParams(mocap_noise_std=0.0, velocity_noise_std=0.0, mocap_latency=0.0, vel_p_acc=2.5,
+                              **AIRFRAME)
+    path = _record(tmp_path / "a.mcap", params, seconds=20.0)
+    (tmp_path / "base.yaml").write_text("vel_p_acc: 2.5\n")
+    out = tmp_path / "plant.yaml"
+    assert main(["fit", str(path), "--max-delay", "0", "--base", str(tmp_path / "base.yaml"), "--out", str(out)]) == 0
+    fitted = MultirotorParams.model_validate(__import__("yaml").safe_load(out.read_text()))
+    assert fitted.vel_p_acc == 2.5 and fitted.drag == pytest.approx(AIRFRAME["drag"], rel=0.1)
+
+
+def test_fit_command_names_a_bad_base_file(tmp_path, capsys):
+    path = _record(tmp_path / "a.mcap", MultirotorParams(), seconds=5.0)
+    (tmp_path / "base.yaml").write_text("vel_p: 2.5\n")
+    assert main(["fit", str(path), "--base", str(tmp_path / "base.yaml")]) == 2
+    assert "vel_p" in capsys.readouterr().err
 
 
 def test_fit_command_names_a_missing_record(tmp_path, capsys):

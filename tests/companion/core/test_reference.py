@@ -67,3 +67,16 @@ def test_shift_tracks_the_reference_ahead_in_time():
 def test_for_vehicle_inverts_the_velocity_d_term_and_the_attitude_lag():
     tr = Tracking.for_vehicle(vel_d_acc=0.58, attitude_time_constant=0.15, kp=1.0)
     assert (tr.ff, tr.jerk, tr.kp) == pytest.approx((1.58, 0.15, 1.0))
+
+
+def test_drag_feed_forward_pays_the_drag_at_the_velocity_led_by_shift_and_lag():
+    tr = Tracking(kp=1.0, ki=0.0, shift=0.1, ff=1.0, jerk=0.2, drag=0.9)
+    v_r, u = np.array([1.0, -0.5]), np.array([0.0, 2.0])
+    _, a_ff, _ = tracking_setpoint(np.zeros(2), v_r, u, np.zeros(2), np.zeros(2), np.zeros(2), 0.05, tr)
+    _, a_nodrag, _ = tracking_setpoint(np.zeros(2), v_r, u, np.zeros(2), np.zeros(2), np.zeros(2), 0.05,
+                                       Tracking(kp=1.0, ki=0.0, shift=0.1, ff=1.0, jerk=0.2))
+    assert a_ff - a_nodrag == pytest.approx(0.9 * (v_r + (0.1 + 0.2) * u))
+
+
+def test_for_vehicle_carries_the_airframes_drag():
+    assert Tracking.for_vehicle(vel_d_acc=0.2, attitude_time_constant=0.1, drag=0.99).drag == 0.99

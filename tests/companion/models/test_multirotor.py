@@ -29,6 +29,45 @@ def test_zero_lag_and_huge_p_gain_converge_to_velocity_setpoint():
     np.testing.assert_allclose(plant.v, v_sp, atol=1e-6)
 
 
+def test_drag_leaves_the_velocity_short_of_the_setpoint_without_the_integral():
+    # dv/dt = P (v_sp - v) - drag v settles at v = P / (P + drag) v_sp: SIH's 1 N/(m/s) on 1 kg with PX4's P = 1.8
+    params = MultirotorParams(drag=1.0, vel_i_acc=0.0, **QUIET)
+    plant = Multirotor(params, T=0.05, n_agents=1, dim=2)
+    plant.reset(np.zeros((1, 2)), np.zeros((1, 2)))
+    for _ in range(200):
+        plant.step(np.array([[1.0, -0.5]]))
+    np.testing.assert_allclose(plant.v[0], np.array([1.0, -0.5]) * 1.8 / 2.8, rtol=1e-3)
+
+
+def test_drag_is_paid_by_its_feed_forward():
+    params = MultirotorParams(drag=1.0, vel_i_acc=0.0, **QUIET)
+    plant = Multirotor(params, T=0.05, n_agents=1, dim=2)
+    v = np.array([[0.8, 0.3]])
+    plant.reset(np.zeros((1, 2)), v)
+    for _ in range(100):
+        plant.step(v, 1.0 * v)
+    np.testing.assert_allclose(plant.v, v, atol=1e-3)
+
+
+def test_the_integrator_can_start_where_it_balances_the_drag():
+    params = MultirotorParams(drag=1.0, **QUIET)
+    v = np.array([[0.5, 0.0]])
+
+    def after_2s(balanced: bool) -> np.ndarray:
+        plant = Multirotor(params, T=0.05, n_agents=1, dim=2)
+        plant.reset(np.zeros((1, 2)), v)
+        if balanced:
+            plant.set_integrator(1.0 * v)
+        for _ in range(40):
+            plant.step(v)
+        return plant.v
+
+    np.testing.assert_allclose(after_2s(True), v, atol=0.01)  # the attitude lag's start at rest costs ~1 %
+    assert np.abs(after_2s(False) - v).max() > 0.1  # from zero it first slows to P / (P + drag) of v_sp
+    with pytest.raises(ValueError, match="integrator must have shape"):
+        Multirotor(params, T=0.05).set_integrator(np.zeros(2))
+
+
 def test_acceleration_feedforward_tracks_a_ramp_better():
     alpha, T, k = 1.0, 0.02, 100  # 1 m/s^2 ramp for 2 s
 
@@ -176,7 +215,9 @@ def _gentle_inputs(rng, k):
     MultirotorParams(attitude_time_constant=0.0, **QUIET),
     MultirotorParams(veld_lp=0.0, vel_i_acc=0.0, **QUIET),
     MultirotorParams(vel_p_acc=0.6, vel_d_acc=0.8, attitude_time_constant=0.05, substeps=7, **QUIET),
-], ids=["stock", "no lag", "raw derivative, no I", "fitted-like"])
+    MultirotorParams(drag=1.0, attitude_time_constant=0.1, **QUIET),
+    MultirotorParams(drag=0.7, attitude_time_constant=0.0, **QUIET),
+], ids=["stock", "no lag", "raw derivative, no I", "fitted-like", "SIH drag", "drag, no lag"])
 def test_period_matrices_reproduce_multirotor_step_while_no_limit_is_active(params):
     T, k = 0.05, 200
     plant = Multirotor(params, T=T, n_agents=1, dim=2)
