@@ -117,6 +117,29 @@ def test_reference_mode_holds_the_paper_gains_that_direct_mode_loses_on_the_real
     assert ref.Df[-last:].max() < 0.05
 
 
+def test_drag_feed_forward_holds_a_1_rad_s_circle_on_the_plant_fitted_to_sitl():
+    from companion.config import load_config
+    from companion.core.reference import Tracking
+    from companion.scenario import build
+    from sim_harness.plants import MultirotorParams
+    from tests.conftest import EXAMPLES
+
+    cfg = load_config(EXAMPLES / "paper_section4.yaml")
+    cfg = cfg.model_copy(update={"formation": cfg.formation.model_copy(update={"omega": 1.0}),
+                                 "gains": cfg.gains.model_copy(update=dict(k11=-1.0, k12=-1.5))})
+    sc = build(cfg)
+    params = MultirotorParams(attitude_time_constant=0.28, drag=0.99)  # examples/plants/px4_v1.16_sih.yaml
+    steps, last = int(40 / sc.T), int(10 / sc.T)
+
+    def df(drag: float) -> float:
+        tr = Tracking(kp=1.0, ki=0.0, ff=1.2, jerk=0.28, shift=0.0125, drag=drag)
+        return float(simulate(sc, steps, plant="realistic", params=params, control="reference", tracking=tr,
+                              record=False).Df[-last:].max())
+
+    assert df(0.99) < 0.07  # 0.050 (README)
+    assert df(0.0) > 0.3  # the drag unpaid: the vehicles fall behind and inside
+
+
 def test_reference_mode_on_the_ideal_plant_is_the_paper_reproduction():
     from companion.config import load_config
     from companion.scenario import build

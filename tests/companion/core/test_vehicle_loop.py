@@ -55,6 +55,20 @@ def test_linear_loop_reproduces_the_realistic_simulation_while_no_limit_is_activ
     np.testing.assert_allclose(pred.Df[:, 0], sim.Df, rtol=0, atol=1e-9)
 
 
+@pytest.mark.parametrize("mode,tracking", [
+    ("direct", None),
+    ("reference", Tracking(kp=1.0, ki=0.0, shift=0.0125, jerk=0.28, drag=0.99, **NO_R3)),
+])
+def test_linear_loop_reproduces_the_simulation_of_a_vehicle_with_drag(paper, mode, tracking):
+    sc = _slow_circle(dataclasses.replace(paper, gains=Gains(-1.0, -1.5, 0.2, 0.4)))
+    params = MultirotorParams(attitude_time_constant=0.28, drag=0.99, **QUIET)  # the plant fitted to SITL
+    steps = 300
+    sim = simulate(sc, steps, plant="realistic", params=params, control=mode, tracking=tracking)
+    pred = predict(_loop(sc, params, mode, tracking), sc.schedule, sc.tau, sc.tau_max, [sc.gains], sc.formation,
+                   sc.exact, sc.p0, sc.v0, steps)
+    np.testing.assert_allclose(pred.Df[:, 0], sim.Df, rtol=0, atol=1e-9)
+
+
 def test_paper_gains_are_unstable_on_the_stock_vehicle_in_direct_mode_through_the_common_mode(paper):
     v = vehicle_verdict(paper.schedule, paper.tau, paper.tau_max, paper.gains, paper.T,
                         _loop(paper, MultirotorParams(), "direct"), jsr_max_len=0)
