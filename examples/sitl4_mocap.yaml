@@ -81,3 +81,6 @@ mocap:
   velocity_window: 0.15      # s: SITL's ground truth comes in 1 cm steps (lat/lon in 1e-7 deg)
 
 logging: {level: info, record: true, record_dir: records}
+
+sim:                     # what `sim-harness swarm` flies this config on: the plant fitted to SIH, with its drag
+  realistic: {attitude_time_constant: 0.28, drag: 0.99}   # examples/plants/px4_v1.16_sih.yaml
