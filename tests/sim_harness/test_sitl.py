@@ -98,8 +98,15 @@ def test_daemon_log_facts_reads_transitions_and_the_exit_line(tmp_path):
 def test_four_sih_instances_fly_the_mocap_path_mission(tmp_path):
     """Take-off, 40 s of the paper's switching topology on a 1 m circle at 0.5 rad/s, land: every
     drone, with EKF2 fusing the bridge's ground-truth poses, scored from PX4's ground truth."""
+    from sim_harness.swarm import check_realtime
+
     cfg = load_config(SITL_EXAMPLE)
-    s = sitl.run(cfg, tmp_path / "sitl", 40.0, make_figures=False)
+    try:  # as companion@.service runs them (and the README's --rt): four SIH on two cores starve the rest
+        check_realtime(10)
+        rt = 10
+    except ValueError:
+        rt = None
+    s = sitl.run(cfg, tmp_path / "sitl", 40.0, make_figures=False, rt_priority=rt)
     assert s["ok"], json.dumps({k: s.get(k) for k in ("error", "failsafes", "exit_codes")})
     # what stock SIH gave in 5 runs (README, 2026-12-21): hover 0.029-0.045 m rms, Df mean 0.225-0.266, max
     # 0.35-0.61; the bounds leave room for a machine whose hypervisor takes a third of it (README: Df 0.6-0.7)
