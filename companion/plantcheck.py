@@ -79,6 +79,17 @@ def vehicle_report(cfg, sc, params: MultirotorParams, label: str) -> tuple[dict,
              + (", the reference's anchor and i_max" if mode == "reference" else "") + ")"]
     reasons: list[str] = []
     warnings: list[str] = []
+    paid = cfg.control.drag if mode == "reference" else 0.0
+    if params.drag > 0 or paid > 0:
+        lines.append(f"  airframe drag {params.drag:g} 1/s; control.drag pays {paid:g} 1/s")
+        if abs(paid - params.drag) > max(0.1, 0.2 * params.drag):
+            warnings.append(
+                f"the plant's drag is {params.drag:g} 1/s and "
+                + (f"control.drag pays {paid:g} 1/s" if mode == "reference" else "control.mode direct pays none")
+                + ": PX4's velocity loop does not know of drag, so the vehicle will "
+                + ("trail its reference and fly inside a circle" if paid < params.drag else
+                   "run ahead of its reference and outside a circle")
+                + " (docs/control.md; 'sim-harness fit' measures the drag from a flight's records)")
     axes = {}
     for name, loop in loops.items():
         v = vehicle_verdict(sc.schedule, sc.tau, sc.tau_max, sc.gains, sc.T, loop)

@@ -478,3 +478,20 @@ def test_the_daemons_brief_start_up_check_decides_as_the_full_check(paper_yaml, 
     brief, _, brief_passed = check_report(cfg, brief=True)
     assert brief_passed == passed == ok
     assert brief["reasons"] == full["reasons"]
+
+
+# ------------------------------------------------------------------ the airframe's drag
+
+
+def test_check_warns_when_control_drag_does_not_pay_the_plants_drag():
+    sitl = str(EXAMPLES / "sitl4_mocap.yaml")  # control.drag 1.0
+    r = run("check", "--config", sitl, "--plant", "realistic", "--json")  # the stock plant: no drag
+    (w,) = [w for w in json.loads(r.stdout)["warnings"] if w.startswith("the plant's drag")]
+    assert "drag is 0 1/s and control.drag pays 1 1/s" in w and "run ahead of its reference" in w
+
+
+def test_check_is_quiet_when_control_drag_pays_the_fitted_plants_drag():
+    sitl = str(EXAMPLES / "sitl4_mocap.yaml")
+    r = run("check", "--config", sitl, "--plant", str(EXAMPLES / "plants" / "px4_v1.16_sih.yaml"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "airframe drag 0.9902 1/s; control.drag pays 1 1/s" in r.stdout and "WARNING: the plant's drag" not in r.stdout
