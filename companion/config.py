@@ -481,9 +481,8 @@ class ControlConfig(Strict):
     shift: float = Field(0.0, ge=0, le=1, description="s: the tracked point is r(t + shift)")
     ff: float = Field(1.2, ge=0, le=5, description="(R2) acceleration feed-forward gain (1 + MPC_XY_VEL_D_ACC)")
     jerk: float = Field(0.25, ge=0, le=2, description="s: (R2) jerk feed-forward (the attitude time constant)")
-    drag: float = Field(0.0, ge=0, le=5, description="1/s: (R2) drag feed-forward, a_ff += drag (v_r + (shift + "
-                                                      "jerk) u): "
-                                                      "the airframe's linear drag per unit mass (PX4 SIH: "
+    drag: float = Field(0.0, ge=0, le=5, description="1/s: (R2) drag feed-forward, a_ff += drag (v_r + (shift + jerk) "
+                                                      "u): the airframe's linear drag per unit mass (PX4 SIH: "
                                                       "SIH_KDV / SIH_MASS = 1.0; sim-harness fit)")
     anchor: Positive = Field(0.5, description="m and m/s: (R3) the most the reference may lead the vehicle")
     i_max: NonNeg = Field(0.3, description="m/s: the most the integral term may add")

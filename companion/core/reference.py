@@ -33,9 +33,9 @@ of the formation (known ahead; the reference's own jerk would carry the
 neighbours' noise): jerk = tau_a. The airframe's drag (-drag v per unit
 mass, which PX4's loop does not know of; its integral takes it out only at
 a constant velocity) is paid ahead: at the velocity being tracked, led by
-the same attitude lag, v_r(t + s + tau_a) ~ v_r + (s + tau_a) u_i. ``lead`` instead previews the velocity
-setpoint, v_r(t + lead) ~ v_r + lead u_i, for a vehicle whose loop is not
-known. ``Tracking.for_vehicle`` derives ff and jerk from a plant's
+the same attitude lag, v_r(t + s + tau_a) ~ v_r + (s + tau_a) u_i.
+``lead`` instead previews the velocity setpoint, v_r(t + lead) ~ v_r +
+lead u_i, for a vehicle whose loop is not known. ``Tracking.for_vehicle`` derives ff and jerk from a plant's
 parameters (fitted to PX4 by ``sim-harness fit``). ``shift`` s makes the
 vehicle track r(t + s) instead of r(t): the lag a vehicle shows beyond the
 model (PX4 SITL: about 0.45 s along the track) is taken out by tracking

@@ -398,13 +398,11 @@ class Multirotor:
         self._drag(v)
 
     def _drag(self, v: np.ndarray) -> None:
-        """The airframe's drag over dt from the velocity at the step's start: v' = a - drag v."""
+        """The airframe's drag over dt from the velocity at the step's start: v' = a - drag v (a 2-D plant's
+        vertical velocity is zero throughout, so its vertical state stays zero)."""
         kd = self.params.drag
         if kd > 0.0:
             dt = self.dt
-            if self.dim == 2:
-                v = v.copy()
-                v[:, 2] = 0.0
             self._p = self._p - (0.5 * kd * dt * dt) * v
             self._v = self._v - (kd * dt) * v
 
