@@ -226,7 +226,7 @@ def cmd_fit(args) -> int:
 
     from companion.record import RecordError
 
-    from .fit import GAINS, FitError, fit
+    from .fit import FitError, fit
     from .plants import MultirotorParams
 
     missing = [p for p in args.records if not Path(p).is_file()]
@@ -234,15 +234,15 @@ def cmd_fit(args) -> int:
         print(f"sim-harness: error: no such record: {missing[0]}", file=sys.stderr)
         return 2
     try:
-        base = None
+        given = MultirotorParams()  # what --base sets (its fields go into --out with the fitted ones)
         if args.base:
             from companion.plantcheck import PlantError, load_plant
             try:
-                base = load_plant(args.base, None)[0].model_copy(update={"mocap_noise_std": 0.0,
-                                                                         "velocity_noise_std": 0.0})
+                given = load_plant(args.base, None)[0]
             except PlantError as exc:
                 print(f"sim-harness: error: {exc}", file=sys.stderr)
                 return 2
+        base = given.model_copy(update={"mocap_noise_std": 0.0, "velocity_noise_std": 0.0})
         res = fit(args.records, window=args.window, max_delay=args.max_delay, base=base,
                   free_gains=args.free_gains)
     except (FitError, RecordError) as exc:
@@ -253,8 +253,9 @@ def cmd_fit(args) -> int:
     print(f"control (reference mode, (R2) inverting this vehicle): ff: {1 + p.vel_d_acc:.2f}, "
           f"jerk: {p.attitude_time_constant:.2f}, drag: {p.drag:.2f}")
     if args.out:
-        fields = {name: round(float(getattr(p, name)), 4) for name in (*GAINS, *res.names) if
-                  name in res.names or getattr(p, name) != getattr(MultirotorParams(), name)}
+        fields = {name: getattr(p, name) for name in MultirotorParams.model_fields
+                  if name in given.model_fields_set or name in res.names}
+        fields = {k: round(float(v), 4) if isinstance(v, float) else v for k, v in fields.items()}
         Path(args.out).write_text(
             f"# sim-harness fit of {len(args.records)} record(s): position rms {res.rms * 100:.1f} cm over "
             f"{res.windows} windows of {args.window:g} s (base parameters: {res.rms_default * 100:.1f} cm)\n"

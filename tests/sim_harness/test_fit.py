@@ -97,3 +97,13 @@ def test_fit_command_names_a_bad_base_file(tmp_path, capsys):
 def test_fit_command_names_a_missing_record(tmp_path, capsys):
     assert main(["fit", str(tmp_path / "nope.mcap")]) == 2
     assert "no such record" in capsys.readouterr().err
+
+
+def test_fit_command_writes_every_field_the_base_file_sets(tmp_path, capsys):
+    params = MultirotorParams(mocap_noise_std=0.0, velocity_noise_std=0.0, mocap_latency=0.0, **AIRFRAME)
+    path = _record(tmp_path / "a.mcap", params, seconds=20.0)
+    (tmp_path / "base.yaml").write_text("tilt_max_deg: 40.0\n")
+    out = tmp_path / "plant.yaml"
+    assert main(["fit", str(path), "--max-delay", "0", "--base", str(tmp_path / "base.yaml"), "--out", str(out)]) == 0
+    written = __import__("yaml").safe_load(out.read_text())
+    assert written["tilt_max_deg"] == 40.0 and set(written) == {"tilt_max_deg", "attitude_time_constant", "drag"}
