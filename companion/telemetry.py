@@ -91,8 +91,8 @@ class Telemetry:
     def state(self, k: int, meas_time: float, p3, v3, mode, flags: wire.HealthFlag) -> None:
         d, pad = self.dim, (0.0,) * (3 - self.dim)  # axes = 2: z is 0 on the wire
         try:
-            msg = wire.State(sender=self.id, seq=self.seq.next(wire.Kind.STATE), send_time=self.now(), k=k,
-                             meas_time=meas_time, dim=d, position=(*map(float, p3[:d]), *pad),
+            msg = wire.State(sender=self.id, seq=self.seq.next(wire.Kind.STATE), send_time=self.now(), k=int(k),
+                             meas_time=float(meas_time), dim=d, position=(*map(float, p3[:d]), *pad),
                              velocity=(*map(float, v3[:d]), *pad), mode=mode, flags=flags)
             self.transport.publish(self._state_key, msg.encode())
         except (wire.WireError, ValueError) as exc:

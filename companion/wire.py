@@ -907,6 +907,11 @@ class _Base:
 
     def encode(self) -> bytes:
         """Validate and serialise. Raises :class:`WireError` if invalid."""
+        fast = _FAST.get(self.KIND)
+        if fast is not None:  # fixed-size kinds: one struct call, checked by decode's fast path
+            data = fast.encode(self)
+            if data is not None:
+                return data
         self.validate()
         return HEADER_LAYOUT.pack(self, magic=MAGIC, version=VERSION, kind=int(self.KIND)) + self._body()
 
@@ -1284,6 +1289,161 @@ LAYOUTS: Final[Mapping[Kind, Layout]] = {kind: cls.LAYOUT for kind, cls in _CLAS
 
 
 # --------------------------------------------------------------------------
+# The fast path of decode(): fixed-size kinds in one struct call
+# --------------------------------------------------------------------------
+
+
+class _FastCodec:
+    """:func:`decode` (and :meth:`_Base.encode`) of one fixed-size kind (STATE, MOCAP, TIMESYNC_RESPONSE) in one ``struct`` call and
+    one pass of comparisons over the raw values, planned once from the kind's :class:`Layout` tables.
+
+    It only ever *accepts*: :meth:`decode` returns the message that the table-driven path would return,
+    or None for anything it does not accept at once, which :func:`decode` then hands to the table-driven
+    path for its verdict and its error text. So a rejection and its reason come from one place, and the
+    tables stay the one definition of the format (tests/companion/test_wire.py checks the two paths agree
+    on valid, mutated and random payloads). A STATE from a neighbour costs about 7 us here instead of 35.
+    """
+
+    _MAX = sys.float_info.max
+    _TINY = math.nextafter(0.0, 1.0)  # (0, ...]: the smallest positive float
+
+    def __init__(self, cls: type[_Base]) -> None:
+        self.cls, self.kind = cls, int(cls.KIND)
+        self.struct = struct.Struct("<" + HEADER_LAYOUT.struct.format[1:] + cls.LAYOUT.struct.format[1:])
+        self.bounds: list[tuple[int, float, float]] = []  # raw[i] in [lo, hi] (NaN is outside)
+        self.members: list[tuple[int, Any]] = []  # raw[i] in the set
+        self.flags: list[tuple[int, int]] = []  # raw[i] sets no bit outside the known ones
+        self.units: list[tuple[int, int, float]] = []  # raw[i:i+n] has norm 1 within tol
+        self.nan_none: list[int] = []  # NaN is None, else finite
+        self.stamps: list[int] = []
+        self.fields: list[tuple[str, int, int, Any]] = []  # (attribute, index, count, convert or None)
+        self.int_vectors: set[int] = set()  # vectors of an integer type, stored as floats (Field.normalise)
+        self.types: list[tuple[str, int, type, bool]] = []  # encode: (attribute, count, its type, None allowed)
+        self.sender = -1
+        i = 0
+        for layout in (HEADER_LAYOUT, cls.LAYOUT):
+            for f in layout.fields:
+                c, n = f.check, f.count
+                if not self._plan(c, f, i, n):
+                    raise TypeError(f"{cls.KIND.name}.{f.name}: no fast path for {type(c).__name__}")
+                if f.name == "sender" and layout is HEADER_LAYOUT:
+                    self.sender = i
+                if c.stored:
+                    convert = (c.enum if isinstance(c, Member) else c.flags if isinstance(c, Flags)
+                               else bool if isinstance(c, _Bool) else None)
+                    self.fields.append((f.name, i, n, convert))
+                    self.types.append((f.name, n, convert or (float if f.code in "df" else int),
+                                       type(c) is Finite and c.nan_is_none))
+                    if n > 1 and f.code not in "df":
+                        self.int_vectors.add(i)
+                i += n
+
+    def _plan(self, c: Check, f: Field, i: int, n: int) -> bool:
+        idx = range(i, i + n)
+        if type(c) is _Framing:
+            return True  # checked first, in decode
+        if type(c) is _UInt:
+            self.bounds += [(j, 0, _INT_MAX[f.code]) for j in idx]
+        elif type(c) is _Time:
+            self.bounds += [(j, self._TINY, TIME_LIMIT_S) for j in idx]
+            if c.stamp:
+                self.stamps += list(idx)
+        elif type(c) is Range:  # and finite, as _bounded checks first
+            self.bounds += [(j, max(c.lo, -self._MAX), min(c.hi, self._MAX)) for j in idx]
+        elif type(c) is Finite and c.nan_is_none:
+            self.nan_none += list(idx)
+        elif type(c) is Finite:
+            self.bounds += [(j, -self._MAX, self._MAX) for j in idx]
+        elif type(c) is Member:
+            self.members += [(j, c.enum._value2member_map_) for j in idx]
+        elif type(c) is Choice:
+            self.members += [(j, frozenset(c.values)) for j in idx]
+        elif type(c) is _Bool:
+            self.members += [(j, (0, 1)) for j in idx]
+        elif type(c) is Flags:
+            self.bounds += [(j, 0, _INT_MAX[f.code]) for j in idx]
+            self.flags += [(j, c.known) for j in idx]
+        elif type(c) is UnitNorm:
+            self.bounds += [(j, -self._MAX, self._MAX) for j in idx]
+            self.units.append((i, n, c.tolerance))
+        else:
+            return False
+        return True
+
+    def decode(self, data: bytes, expected_id: int | None, now: float | None, tolerance: float) -> _Base | None:
+        if len(data) != self.struct.size:
+            return None
+        raw = self.struct.unpack(data)
+        if raw[0] != MAGIC or raw[1] != VERSION or raw[2] != self.kind:
+            return None
+        if expected_id is not None and raw[self.sender] != expected_id:
+            return None
+        for j, lo, hi in self.bounds:
+            if not lo <= raw[j] <= hi:
+                return None
+        for j, allowed in self.members:
+            if raw[j] not in allowed:
+                return None
+        for j, known in self.flags:
+            if raw[j] & ~known:
+                return None
+        for j in self.nan_none:
+            if not (math.isnan(raw[j]) or -self._MAX <= raw[j] <= self._MAX):
+                return None
+        for j, n, tol in self.units:
+            if abs(math.sqrt(math.fsum(x * x for x in raw[j:j + n])) - 1.0) > tol:
+                return None
+        if now is not None and not self.cls.FUTURE_EXEMPT:
+            for j in self.stamps:
+                if raw[j] > now + tolerance:
+                    return None
+        msg = object.__new__(self.cls)
+        values = msg.__dict__
+        for name, j, n, convert in self.fields:
+            if n > 1:
+                values[name] = tuple(map(float, raw[j:j + n])) if j in self.int_vectors else raw[j:j + n]
+            elif convert is not None:
+                values[name] = convert(raw[j])
+            elif j in self.nan_none and math.isnan(raw[j]):
+                values[name] = None
+            else:
+                values[name] = raw[j]
+        try:
+            msg._check_rules()
+        except WireError:
+            return None
+        return msg
+
+    def encode(self, msg: _Base) -> bytes | None:
+        """``msg``'s bytes if every attribute has exactly the type decode gives it and its bytes pass
+        :meth:`decode`; None otherwise (then :meth:`_Base.encode` validates field by field and says why)."""
+        values = msg.__dict__
+        flat: list[Any] = [MAGIC, VERSION, self.kind]
+        for name, n, t, none_ok in self.types:
+            v = values[name]
+            if n > 1:
+                if type(v) is not tuple or len(v) != n or any(type(x) is not t for x in v):
+                    return None
+                flat.extend(v)
+            elif type(v) is t:
+                flat.append(v)
+            elif none_ok and v is None:
+                flat.append(math.nan)
+            else:
+                return None
+        try:
+            data = self.struct.pack(*flat)
+        except (struct.error, OverflowError):
+            return None
+        return data if self.decode(data, None, None, 0.0) is not None else None
+
+
+_FAST: Final[Mapping[Kind, _FastCodec]] = {
+    kind: _FastCodec(cls) for kind, cls in _CLASSES.items() if cls.LAYOUT.tail is None
+    and all(type(f.check) is not _ZeroInRequest for f in cls.LAYOUT.fields)}
+
+
+# --------------------------------------------------------------------------
 # Decoding
 # --------------------------------------------------------------------------
 
@@ -1333,6 +1493,17 @@ def decode(kind_or_any: KindSpec, data: bytes, *, expected_id: int | None = None
     ``TypeError``/``ValueError`` only for an invalid ``kind_or_any``.
     """
     want = _expected_kind(kind_or_any)
+    fast = _FAST.get(want) if want is not None else None  # type: ignore[call-overload]
+    if fast is not None and type(data) is bytes:
+        msg = fast.decode(data, expected_id, now, future_tolerance)
+        if msg is not None:
+            return msg  # type: ignore[return-value]
+    return _decode_tables(want, data, expected_id, now, future_tolerance)
+
+
+def _decode_tables(want: Kind | None, data: bytes, expected_id: int | None, now: float | None,
+                   future_tolerance: float) -> Message:
+    """:func:`decode` field by field from the layout tables: every kind, every verdict, every error text."""
     if not isinstance(data, bytes):
         # memoryview() accepts only buffers; bytes(int) would allocate zeros.
         data = memoryview(data).tobytes()

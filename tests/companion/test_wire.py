@@ -789,6 +789,99 @@ def test_fuzz_extended_valid_messages_never_raise(valid, extra):
     assert msg is None and reason is not None
 
 
+
+# --------------------------------------------------------------------------
+# decode's fast path (fixed-size kinds) agrees with the layout tables
+# --------------------------------------------------------------------------
+
+FIXED = ["state", "mocap", "timesync_response"]
+FIXED_BYTES = [SAMPLES[n]().encode() for n in FIXED]
+SPECIAL = [math.nan, -math.nan, math.inf, -math.inf, 0.0, -0.0, 5e-324, 1.0, -1.0, 0.5, 100.0, 100.00000000000001,
+           -100.00000000000001, 1.0e4, -1.0e4, 1.0e4 * (1 + 1e-15), 1.0e10, 1.0e10 * (1 + 1e-15), NOW + 0.6, 1e308]
+
+
+def _double_offsets(kind: Kind) -> list[int]:
+    """The byte offset of every f64 value of ``kind`` (header and body)."""
+    out, offset = [], 0
+    for layout in (wire.HEADER_LAYOUT, wire.LAYOUTS[kind]):
+        for f in layout.fields:
+            for _ in range(f.count):
+                if f.code == "d":
+                    out.append(offset)
+                offset += f.size // f.count if f.code != "s" else f.size
+    return out
+
+
+def _assert_paths_agree(data: bytes, expected_id: int | None = None, now: float | None = NOW) -> bool:
+    """The fast path returns what the tables return, or None where they reject; True if accepted."""
+    kind = Kind(data[3]) if len(data) > 3 and data[3] in Kind._value2member_map_ else Kind.STATE
+    kind = kind if kind in wire._FAST else Kind.STATE
+    fast = wire._FAST[kind].decode(data, expected_id, now, wire.DEFAULT_FUTURE_TOLERANCE_S)
+    try:
+        table = wire._decode_tables(kind, data, expected_id, now, wire.DEFAULT_FUTURE_TOLERANCE_S)
+    except WireError:
+        assert fast is None
+        return False
+    assert fast is not None, "the fast path declined a message the tables accept"
+    assert fast == table
+    assert {k: type(v) for k, v in vars(fast).items()} == {k: type(v) for k, v in vars(table).items()}
+    return True
+
+
+def test_fast_path_serves_exactly_the_fixed_size_kinds():
+    assert set(wire._FAST) == {Kind.STATE, Kind.MOCAP, Kind.TIMESYNC_RESPONSE}
+
+
+@pytest.mark.parametrize("name", FIXED)
+def test_fast_path_accepts_each_valid_message_as_the_tables_do(name):
+    msg = SAMPLES[name]()
+    assert _assert_paths_agree(msg.encode(), expected_id=msg.sender)
+    assert wire._FAST[msg.KIND].decode(msg.encode(), msg.sender, NOW, 0.5) == msg
+
+
+@pytest.mark.parametrize("name", FIXED)
+def test_fast_path_declines_another_sender_a_future_stamp_and_a_wrong_size(name):
+    msg = SAMPLES[name]()
+    data, fast = msg.encode(), wire._FAST[msg.KIND]
+    assert fast.decode(data, msg.sender + 1, NOW, 0.5) is None
+    assert fast.decode(data + b"\0", None, None, 0.5) is None
+    if not msg.FUTURE_EXEMPT:
+        assert fast.decode(data, None, NOW - 10.0, 0.5) is None
+
+
+def test_decode_of_a_declined_state_gives_the_tables_reason_and_field():
+    data = patch(make_state().encode(), wire.HEADER.size + 17 + 8, "d", math.nan)  # position.y
+    with pytest.raises(WireError, match=r"STATE\.position") as info:
+        decode(Kind.STATE, data)
+    assert info.value.reason == "nonfinite"
+
+
+def test_fast_path_keeps_the_2d_rule_of_state():
+    data = make_state(dim=2, position=(1.0, 2.0, 0.0), velocity=(0.5, 0.5, 0.0)).encode()
+    z = _double_offsets(Kind.STATE)[4]  # position.z
+    assert _assert_paths_agree(data)
+    assert not _assert_paths_agree(patch(data, z, "d", 0.25))
+
+
+@FUZZ
+@given(st.sampled_from(FIXED_BYTES), st.data())
+def test_fuzz_fast_path_agrees_on_special_values_in_every_float(valid, draw):
+    kind = Kind(valid[3])
+    data = valid
+    for offset in draw.draw(st.lists(st.sampled_from(_double_offsets(kind)), min_size=1, max_size=3)):
+        data = patch(data, offset, "d", draw.draw(st.sampled_from(SPECIAL)))
+    _assert_paths_agree(data)
+
+
+@FUZZ
+@given(st.sampled_from(FIXED_BYTES), st.data())
+def test_fuzz_fast_path_agrees_on_bit_flipped_messages(valid, draw):
+    buf = bytearray(valid)
+    for bit in draw.draw(st.lists(st.integers(0, len(buf) * 8 - 1), min_size=1, max_size=4)):
+        buf[bit // 8] ^= 1 << (bit % 8)
+    _assert_paths_agree(bytes(buf), now=draw.draw(st.sampled_from([None, NOW])))
+
+
 times = st.floats(1.0, wire.TIME_LIMIT_S)
 sender_ids = st.integers(0, 0xFFFF)
 seqs = st.integers(0, 0xFFFF_FFFF)
@@ -869,6 +962,41 @@ def test_generated_valid_messages_round_trip(msg):
     data = msg.encode()
     assert decode(msg.KIND, data, expected_id=msg.sender) == msg
     assert decode(ANY, data).encode() == data
+
+
+def _table_encode(msg) -> bytes:
+    """encode() field by field from the layout tables (no fast path)."""
+    msg.validate()
+    return wire.HEADER_LAYOUT.pack(msg, magic=wire.MAGIC, version=wire.VERSION, kind=int(msg.KIND)) + msg._body()
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.one_of(states(), mocaps(), timesyncs()))
+def test_fast_encode_gives_the_tables_bytes(msg):
+    if msg.KIND in wire._FAST:
+        assert wire._FAST[msg.KIND].encode(msg) == _table_encode(msg)
+    assert msg.encode() == _table_encode(msg)
+
+
+@pytest.mark.parametrize("name", FIXED)
+def test_fast_encode_serves_each_valid_fixed_size_message(name):
+    msg = SAMPLES[name]()
+    assert wire._FAST[msg.KIND].encode(msg) == _table_encode(msg)
+
+
+def test_encode_of_an_invalid_state_still_names_the_field():
+    with pytest.raises(WireError, match=r"STATE\.velocity") as info:
+        make_state(velocity=(0.0, math.inf, 0.0)).encode()
+    assert info.value.reason == "nonfinite"
+
+
+def test_encode_of_a_state_with_numpy_values_takes_the_tables_path():
+    import numpy as np
+
+    msg = make_state(meas_time=np.float64(NOW - 0.02), k=np.int64(1000))
+    assert wire._FAST[Kind.STATE].encode(msg) is None  # not the types decode gives
+    with pytest.raises(WireError, match=r"STATE\.k must be an int"):
+        msg.encode()
 
 
 # --------------------------------------------------------------------------
