@@ -18,10 +18,11 @@ class PlantError(ValueError):
     """--plant names no usable vehicle model."""
 
 
-def load_plant(spec: str, cfg) -> tuple[MultirotorParams, str]:
-    """--plant: ``realistic`` (stock MultirotorParams), ``config`` (the config's sim.realistic) or a YAML/JSON
-    file of MultirotorParams fields (what ``sim-harness fit --out`` writes; a swarm.yaml's sim.realistic
-    section works too). Returns (params, label)."""
+def load_plant(spec: str, cfg, option: str = "--plant") -> tuple[MultirotorParams, str]:
+    """--plant: ``realistic`` (stock MultirotorParams), ``config`` (the config's sim.realistic; only with a
+    ``cfg``) or a YAML/JSON file of MultirotorParams fields (what ``sim-harness fit --out`` writes; a
+    swarm.yaml's sim.realistic section works too). Returns (params, label). ``option``: the command-line
+    option the errors name."""
     import yaml
     from pydantic import ValidationError
 
@@ -31,8 +32,9 @@ def load_plant(spec: str, cfg) -> tuple[MultirotorParams, str]:
         return cfg.sim.realistic, "config (the config's sim.realistic)"
     path = Path(spec)
     if not path.is_file():
-        raise PlantError(f"--plant {spec}: expected realistic, config or a YAML/JSON file of MultirotorParams "
-                         "fields, and there is no such file")
+        choices = "realistic, config" if cfg is not None else "realistic"
+        raise PlantError(f"{option} {spec}: expected {choices} or a YAML/JSON file of MultirotorParams "
+                         "fields (a swarm.yaml's sim.realistic works too), and there is no such file")
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except (yaml.YAMLError, UnicodeDecodeError) as exc:

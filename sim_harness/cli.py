@@ -238,7 +238,7 @@ def cmd_fit(args) -> int:
         if args.base:
             from companion.plantcheck import PlantError, load_plant
             try:
-                given = load_plant(args.base, None)[0]
+                given = load_plant(args.base, None, option="--base")[0]
             except PlantError as exc:
                 print(f"sim-harness: error: {exc}", file=sys.stderr)
                 return 2

@@ -94,6 +94,13 @@ def test_fit_command_names_a_bad_base_file(tmp_path, capsys):
     assert "vel_p" in capsys.readouterr().err
 
 
+def test_fit_command_refuses_base_config_naming_base_not_plant(tmp_path, capsys):
+    path = _record(tmp_path / "a.mcap", MultirotorParams(), seconds=2.0)
+    assert main(["fit", str(path), "--base", "config"]) == 2
+    err = capsys.readouterr().err
+    assert "--base config: expected realistic or a YAML/JSON file" in err and "--plant" not in err
+
+
 def test_fit_command_names_a_missing_record(tmp_path, capsys):
     assert main(["fit", str(tmp_path / "nope.mcap")]) == 2
     assert "no such record" in capsys.readouterr().err
