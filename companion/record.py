@@ -19,10 +19,14 @@ Design, for a record that survives what a flight can do to it:
 * ``tick``/``event``/``health`` only check and encode the message (in the
   caller's thread, about 20 us) and queue the bytes; a writer thread puts
   them in the file, so a slow SD card never stalls the control loop.
-* Every batch the writer thread takes from the queue (normally one message)
-  becomes its own uncompressed MCAP chunk and is handed to the OS at once: a
-  process killed with SIGKILL loses at most the message being written. The
-  file is also fsync'ed every ``fsync_interval`` seconds (power loss).
+* An event or a health message wakes the writer at once; ticks wait for it
+  to wake on its own, every ``batch_interval`` (0.25 s: 5 ticks at 20 Hz).
+  Each wake-up of a thread costs 0.1-0.3 ms of CPU on a virtual machine, and
+  waking the writer for every tick was a fifth of a daemon's CPU
+  (README, Benchmarks). Each batch becomes its own uncompressed MCAP chunk,
+  handed to the OS at once: a process killed with SIGKILL loses at most the
+  last ``batch_interval`` of ticks, and no event. The file is also fsync'ed
+  every ``fsync_interval`` seconds (power loss).
 * Disk trouble (any OSError, e.g. a full or removed card) is logged once at
   error level and every later message is dropped and counted: nothing is
   ever raised into the control loop. ``ok``, ``error`` and ``dropped`` tell.
@@ -38,10 +42,10 @@ import json
 import logging
 import math
 import os
-import queue
 import re
 import threading
 import time
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -364,12 +368,14 @@ class FlightRecorder:
     directory must exist. Failing to create it is logged, not raised: check ``ok``.
 
     ``threaded=False`` writes in the caller's thread (tools, tests); ``max_pending``
-    bounds the queue (messages beyond it are dropped and counted, never blocked on).
+    bounds the queue (messages beyond it are dropped and counted, never blocked on);
+    ``batch_interval``: how long ticks may wait in the queue (events and health never wait).
     """
 
     def __init__(self, path: str | os.PathLike, *, agent_id: int, swarm: str, T: float, axes: int | str,
                  metadata: Mapping[str, Any] | None = None, config_text: str | None = None,
-                 threaded: bool = True, fsync_interval: float | None = 1.0, max_pending: int = 4096) -> None:
+                 threaded: bool = True, fsync_interval: float | None = 1.0, max_pending: int = 4096,
+                 batch_interval: float = 0.25) -> None:
         self.path = Path(path)
         self.agent_id = int(agent_id)
         self.swarm = str(swarm)
@@ -386,7 +392,11 @@ class FlightRecorder:
         self._file = None
         self._writer = None
         self._thread: threading.Thread | None = None
-        self._queue: queue.SimpleQueue | None = None
+        self._queue: deque | None = None  # what the writer thread has still to write (deque: thread-safe ends)
+        self._wake = threading.Event()  # set: the writer should not wait out its batch_interval
+        if not batch_interval > 0:
+            raise ValueError(f"batch_interval must be > 0 s, got {batch_interval!r}")
+        self._batch_interval = float(batch_interval)
 
         metadata = dict(metadata or {})
         clash = sorted(set(metadata) & set(RESERVED_META))
@@ -413,7 +423,7 @@ class FlightRecorder:
             self._fail(exc, "cannot create the flight record")
             return
         if threaded:
-            self._queue = queue.SimpleQueue()
+            self._queue = deque()
             self._thread = threading.Thread(target=self._run, name=f"record-agent{self.agent_id}", daemon=True)
             self._thread.start()
 
@@ -449,7 +459,8 @@ class FlightRecorder:
         if self._queue is None:
             return self._safe(self._sync_flush)
         done = threading.Event()
-        self._queue.put(done)
+        self._queue.append(done)
+        self._wake.set()
         return done.wait(timeout) and not self._failed
 
     def close(self, timeout: float = 5.0) -> None:
@@ -460,7 +471,8 @@ class FlightRecorder:
                 return
             self._closed = True
         if self._thread is not None:
-            self._queue.put(_STOP)
+            self._queue.append(_STOP)
+            self._wake.set()
             self._thread.join(timeout)
             if self._thread.is_alive():
                 self._fail(TimeoutError(f"writer thread still busy after {timeout:g} s"), "cannot close")
@@ -510,28 +522,28 @@ class FlightRecorder:
         if self._queue is None:
             self._safe(self._write_batch, [item])
             return
-        if self._queue.qsize() >= self._max_pending:
+        if len(self._queue) >= self._max_pending:
             self.dropped += 1
             return
-        self._queue.put(item)
+        self._queue.append(item)
+        if topic != TICK_TOPIC:  # an event (a transition, a failsafe) or health: into the file now
+            self._wake.set()
 
     def _run(self) -> None:
-        q = self._queue
+        q, wake = self._queue, self._wake
         stop = False
         while not stop:
+            wake.wait(self._batch_interval)
+            wake.clear()  # before taking the batch: a message queued from here on sets it again
             batch, waiters = [], []
-            item = q.get()
-            while True:
+            while q:
+                item = q.popleft()
                 if item is _STOP:
                     stop = True
                 elif isinstance(item, threading.Event):
                     waiters.append(item)
                 else:
                     batch.append(item)
-                try:
-                    item = q.get_nowait()
-                except queue.Empty:
-                    break
             if batch:
                 if self._failed:
                     self.dropped += len(batch)

@@ -284,6 +284,54 @@ def test_a_writer_killed_with_sigkill_leaves_a_readable_record(tmp_path):
     assert r.meta["agent_id"] == 2
 
 
+def _read_until(path, done, timeout=10.0):
+    """The record as read from disk, again and again until ``done(record)`` or ``timeout``."""
+    import time
+
+    end = time.monotonic() + timeout
+    while True:
+        r = read_record(path)
+        if done(r) or time.monotonic() > end:
+            return r
+        time.sleep(0.02)
+
+
+def test_ticks_wait_in_the_queue_for_the_batch_interval(tmp_path):
+    import time
+
+    rec = FlightRecorder(tmp_path / "b.mcap", agent_id=1, swarm="s", T=0.05, axes=2, batch_interval=60.0)
+    try:
+        rec.tick(k=0, t=T0, mode="formation")
+        time.sleep(0.3)
+        assert read_record(tmp_path / "b.mcap").ticks == []  # not woken for a tick
+    finally:
+        rec.close()
+    assert [tk["k"] for tk in read_record(tmp_path / "b.mcap").ticks] == [0]  # close writes what waited
+
+
+def test_an_event_wakes_the_writer_and_takes_the_waiting_ticks_with_it(tmp_path):
+    rec = FlightRecorder(tmp_path / "e.mcap", agent_id=1, swarm="s", T=0.05, axes=2, batch_interval=60.0)
+    try:
+        rec.tick(k=0, t=T0, mode="formation")
+        rec.tick(k=1, t=T0 + 0.05, mode="formation")
+        rec.event("transition", "FORMATION -> HOLD: MocapLost", T0 + 0.06)
+        r = _read_until(tmp_path / "e.mcap", lambda r: r.events)
+        assert [e["kind"] for e in r.events] == ["transition"] and [tk["k"] for tk in r.ticks] == [0, 1]
+    finally:
+        rec.close()
+
+
+def test_ticks_reach_the_file_within_the_batch_interval_on_their_own(tmp_path):
+    rec = FlightRecorder(tmp_path / "t.mcap", agent_id=1, swarm="s", T=0.05, axes=2, batch_interval=0.05)
+    try:
+        for k in range(3):
+            rec.tick(k=k, t=T0 + 0.05 * k, mode="formation")
+        r = _read_until(tmp_path / "t.mcap", lambda r: len(r.ticks) == 3)
+        assert [tk["k"] for tk in r.ticks] == [0, 1, 2]
+    finally:
+        rec.close()
+
+
 def test_reading_what_is_not_a_record(tmp_path):
     with pytest.raises(FileNotFoundError):
         read_record(tmp_path / "missing.mcap")
