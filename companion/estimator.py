@@ -9,6 +9,7 @@ about window / 2 (25 ms with the default 50 ms window).
 from __future__ import annotations
 
 import math
+import threading
 from collections import deque
 
 import numpy as np
@@ -20,26 +21,30 @@ class VelocityEstimator:
             raise ValueError("window must be > 0 s")
         self.window = window
         self.samples: deque[tuple[float, np.ndarray]] = deque(maxlen=max_samples)
+        self._lock = threading.Lock()  # poses come in on the transport's thread, the tick reads in the loop's
 
     def reset(self) -> None:
-        self.samples.clear()
+        with self._lock:
+            self.samples.clear()
 
     def update(self, t: float, p) -> None:
         """Add a pose taken at time t; older-or-equal times are ignored."""
         p = np.asarray(p, dtype=float)
         if not math.isfinite(t) or not all(map(math.isfinite, p.ravel().tolist())):  # (a 3-vector: no numpy call)
             return
-        if self.samples and t <= self.samples[-1][0]:
-            return
-        self.samples.append((t, p))
-        while self.samples and self.samples[0][0] < t - self.window - 1e-9 and len(self.samples) > 2:
-            self.samples.popleft()
+        with self._lock:
+            if self.samples and t <= self.samples[-1][0]:
+                return
+            self.samples.append((t, p))
+            while self.samples and self.samples[0][0] < t - self.window - 1e-9 and len(self.samples) > 2:
+                self.samples.popleft()
 
     def velocity(self) -> np.ndarray | None:
         """The fitted slope, or None with fewer than two poses."""
-        if len(self.samples) < 2:
-            return None
-        t = np.array([s[0] for s in self.samples])
-        P = np.array([s[1] for s in self.samples])
+        with self._lock:
+            if len(self.samples) < 2:
+                return None
+            t = np.array([s[0] for s in self.samples])
+            P = np.array([s[1] for s in self.samples])
         tc = t - t.mean()
         return (tc @ (P - P.mean(axis=0))) / (tc @ tc)

@@ -5,6 +5,7 @@ mocap bridge)."""
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import numpy as np
@@ -77,7 +78,8 @@ class VehicleMocap(MocapSource):
 class ZenohMocap(MocapSource):
     """MOCAP messages for this agent over the transport, converted to ENU.
     ``on_pose`` (if given) is called with each accepted pose, e.g. to forward
-    it to PX4's EKF2 at the mocap rate."""
+    it to PX4's EKF2 at the mocap rate. Poses are taken on the transport's own
+    thread (``subscribe_direct``), one at a time: ``on_pose`` must be thread-safe."""
 
     def __init__(self, transport, prefix: str, agent_id: int, drops: wire.DropCounter, clock=time.time,
                  future_tolerance: float = 0.05, on_pose=None):
@@ -88,16 +90,21 @@ class ZenohMocap(MocapSource):
         self.clock = clock
         self.future_tolerance = future_tolerance
         self._latest: Pose | None = None
+        self._lock = threading.Lock()
         self.received = 0
         self.on_pose = on_pose
 
     async def start(self) -> None:
-        self.transport.subscribe(self.key, self._on_sample)
+        self.transport.subscribe_direct(self.key, self._on_sample)
 
     async def close(self) -> None:
         pass  # the transport undeclares its subscribers on close
 
     def _on_sample(self, key: str, payload: bytes, recv_time: float) -> None:
+        with self._lock:  # a transport may deliver from more than one thread
+            self._take(key, payload, recv_time)
+
+    def _take(self, key: str, payload: bytes, recv_time: float) -> None:
         msg, reason = wire.safe_decode(wire.Kind.MOCAP, payload, expected_id=keys.agent_id(key), now=recv_time,
                                        future_tolerance=self.future_tolerance, drops=self.drops)
         if msg is None:

@@ -43,6 +43,13 @@ class Transport(abc.ABC):
         delivers them too: this default."""
         self.subscribe(key_expr, handler, latest=latest)
 
+    def subscribe_direct(self, key_expr: str, handler: Handler) -> None:
+        """As :meth:`subscribe`, but ``handler`` may run in a transport thread as each sample arrives, with no
+        hop to the loop (mocap poses on their way to the autopilot: behind a busy tick they waited for the
+        loop). It must be fast, thread-safe, and must not raise. A transport without threads of its own
+        delivers in the loop thread: this default."""
+        self.subscribe(key_expr, handler)
+
     @abc.abstractmethod
     def declare_queryable(self, key: str, handler: QueryHandler) -> None:
         """Answer queries on key with handler(key, payload) -> reply payload (or None: no reply).

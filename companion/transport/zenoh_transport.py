@@ -413,6 +413,41 @@ class ZenohTransport(Transport):
                 raise TransportError(f"subscribe {key_expr!r}: the transport was closed")
             self._subscribers.append(sub)
 
+    def subscribe_direct(self, key_expr: str, handler: Handler) -> None:
+        """``handler`` runs on zenoh's own thread as each sample arrives (``indirect=False``): no Python thread
+        of zenoh's in between, and no wait for the event loop, which may be in a tick."""
+        session = self._require_session(f"subscribe {key_expr!r}")
+        clock = self.clock
+
+        def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread
+            t = clock()
+            try:
+                if len(sample.payload) > MAX_PAYLOAD:
+                    self._count("dropped_oversize")
+                    return
+                key, data = str(sample.key_expr), sample.payload.to_bytes()
+            except Exception:  # noqa: BLE001 - never raise into zenoh
+                self._count("callback_errors")
+                return
+            self._count("received")
+            if self._session is None:
+                return
+            try:
+                handler(key, data, t)
+            except Exception:  # noqa: BLE001
+                self._count("callback_errors")
+                _log.exception("direct subscriber handler for %r raised", key)
+
+        try:
+            sub = session.declare_subscriber(key_expr, _callback(on_sample, None))
+        except Exception as exc:
+            raise TransportError(f"cannot subscribe to {key_expr!r}: {_zmsg(exc)}") from None
+        with self._lock:
+            if self._session is None:  # closed meanwhile
+                sub.undeclare()
+                raise TransportError(f"subscribe {key_expr!r}: the transport was closed")
+            self._subscribers.append(sub)
+
     def _dispatch(self, handler: Handler, key: str, data: bytes, t: float) -> None:  # loop thread
         if self._session is None:
             return

@@ -272,6 +272,41 @@ def test_handler_exceptions_are_counted_not_raised():
     run(main())
 
 
+def test_a_direct_subscription_delivers_while_the_loop_is_busy():
+    async def main():
+        async with two_transports() as (a, b):
+            got: list[tuple[bytes, str]] = []
+            b.subscribe_direct("ztest/pose", lambda k, p, rt: got.append((p, threading.current_thread().name)))
+            a.subscribe("ztest/pose", lambda k, p, rt: None)
+            assert await eventually(lambda: got, tick=lambda: a.publish("ztest/pose", b"warm-up"))
+            got.clear()
+            a.publish("ztest/pose", b"while-busy")
+            end = time.monotonic() + 3.0
+            while b"while-busy" not in [p for p, _ in got] and time.monotonic() < end:
+                time.sleep(0.01)  # the loop thread is busy (a long tick): nothing of the loop's can run
+            threads = {p: name for p, name in got}
+            assert b"while-busy" in threads
+            assert threads[b"while-busy"] != threading.current_thread().name  # zenoh's thread, not the loop's
+
+    run(main())
+
+
+def test_a_direct_handler_that_raises_is_counted():
+    async def main():
+        async with two_transports() as (a, b):
+            calls = []
+
+            def bad(k, p, rt):
+                calls.append(p)
+                raise ValueError("boom")
+
+            b.subscribe_direct("ztest/pose", bad)
+            assert await eventually(lambda: len(calls) >= 3, tick=lambda: a.publish("ztest/pose", b"p"))
+            assert b.stats["callback_errors"] >= 3
+
+    run(main())
+
+
 def test_subscriber_is_robust_to_a_closed_loop():
     (ca, cb) = mesh_configs(2)
     a, b = ZenohTransport(ca), ZenohTransport(cb)
