@@ -2,7 +2,8 @@
 
 A transport moves opaque byte payloads under key expressions. Handlers run
 in the asyncio loop's thread (the driver bridges from its own threads with
-``loop.call_soon_threadsafe``), receive ``(key, payload, receive_time)`` with
+``loop.call_soon_threadsafe``; ``subscribe_direct`` is the one exception),
+receive ``(key, payload, receive_time)`` with
 receive_time on the swarm clock (``time.time()``), and must not block.
 ``close()`` undeclares everything and must always be called (a zenoh
 subscriber with a Python callback left declared hangs the process at exit).
