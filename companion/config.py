@@ -441,6 +441,10 @@ class MocapConfig(Strict):
                                  "IMU-aided, smoother, and what PX4's own velocity loop compares the setpoint with)")
     velocity_window: Positive = Field(0.05, description="s, the estimator's window (its lag is about half of it); "
                                                         "coarse poses (PX4 SITL ground truth: 1 cm) need 0.1-0.2")
+    velocity_fit: Literal["slope", "quadratic"] = Field(
+        "slope", description="slope: a line's slope over the window (late by about velocity_window / 2); "
+                             "quadratic: a parabola's velocity at the newest pose (no lag under a constant "
+                             "acceleration, about 4x the noise)")
     bridge: MocapBridgeConfig = Field(default_factory=lambda: MocapBridgeConfig(),
                                       description="companion mocap-bridge, on the ground station")
 

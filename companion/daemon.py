@@ -79,7 +79,7 @@ class Daemon:
         self.link_checks = events.LinkChecks(sf.neighbour_timeout, sf.ground_timeout, sf.ground_land_after)
         self.separation = events.SeparationCheck(sf.min_separation)
         self.clocks = ClockView(sf.clock_offset_max)
-        self.estimator = VelocityEstimator(cfg.mocap.velocity_window)
+        self.estimator = VelocityEstimator(cfg.mocap.velocity_window, fit=cfg.mocap.velocity_fit)
         self.stats = LoopStats()
         self.transport, self.vehicle, self.mocap = transport, vehicle, mocap
         self.recorder, self.notifier = recorder, notifier

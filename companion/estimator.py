@@ -16,10 +16,18 @@ import numpy as np
 
 
 class VelocityEstimator:
-    def __init__(self, window: float = 0.05, max_samples: int = 64):
+    """``fit``: ``slope``, the line's slope (the velocity at the window's middle: late by about window / 2, so
+    on a circle it points behind the vehicle's); ``quadratic``, p(t) = c0 + v (t - t_n) + c2 (t - t_n)^2 fitted
+    over the same poses, v at the newest pose's time t_n: no lag under a constant acceleration, at the price
+    of more noise (about 4x the slope's for evenly spaced poses)."""
+
+    def __init__(self, window: float = 0.05, max_samples: int = 64, fit: str = "slope"):
         if window <= 0:
             raise ValueError("window must be > 0 s")
+        if fit not in ("slope", "quadratic"):
+            raise ValueError(f"fit must be 'slope' or 'quadratic', got {fit!r}")
         self.window = window
+        self.fit = fit
         self.samples: deque[tuple[float, np.ndarray]] = deque(maxlen=max_samples)
         self._lock = threading.Lock()  # poses come in on the transport's thread, the tick reads in the loop's
 
@@ -46,5 +54,9 @@ class VelocityEstimator:
                 return None
             t = np.array([s[0] for s in self.samples])
             P = np.array([s[1] for s in self.samples])
+        if self.fit == "quadratic" and len(t) >= 4:
+            dt = t - t[-1]
+            coef = np.linalg.lstsq(np.stack([np.ones_like(dt), dt, dt * dt], axis=1), P, rcond=None)[0]
+            return coef[1]
         tc = t - t.mean()
         return (tc @ (P - P.mean(axis=0))) / (tc @ tc)
