@@ -764,14 +764,20 @@ def test_fuzz_valid_header_with_arbitrary_body_never_raises(kind, body):
     _decode_only_raises_wire_error(data)
 
 
+def _flip_bits(valid: bytes, draw, most: int) -> bytes:
+    """``valid`` with 1..``most`` of its bits flipped (drawn)."""
+    buf = bytearray(valid)
+    for bit in draw.draw(st.lists(st.integers(0, len(buf) * 8 - 1), min_size=1, max_size=most)):
+        buf[bit // 8] ^= 1 << (bit % 8)
+    return bytes(buf)
+
+
 @FUZZ
 @given(st.sampled_from(VALID_BYTES), st.data())
 def test_fuzz_bit_flipped_valid_messages_never_raise(valid, draw):
-    buf = bytearray(valid)
-    for bit in draw.draw(st.lists(st.integers(0, len(buf) * 8 - 1), min_size=1, max_size=8)):
-        buf[bit // 8] ^= 1 << (bit % 8)
-    safe_decode(ANY, bytes(buf), now=NOW)
-    _decode_only_raises_wire_error(bytes(buf))
+    data = _flip_bits(valid, draw, 8)
+    safe_decode(ANY, data, now=NOW)
+    _decode_only_raises_wire_error(data)
 
 
 @FUZZ
@@ -876,10 +882,7 @@ def test_fuzz_fast_path_agrees_on_special_values_in_every_float(valid, draw):
 @FUZZ
 @given(st.sampled_from(FIXED_BYTES), st.data())
 def test_fuzz_fast_path_agrees_on_bit_flipped_messages(valid, draw):
-    buf = bytearray(valid)
-    for bit in draw.draw(st.lists(st.integers(0, len(buf) * 8 - 1), min_size=1, max_size=4)):
-        buf[bit // 8] ^= 1 << (bit % 8)
-    _assert_paths_agree(bytes(buf), now=draw.draw(st.sampled_from([None, NOW])))
+    _assert_paths_agree(_flip_bits(valid, draw, 4), now=draw.draw(st.sampled_from([None, NOW])))
 
 
 times = st.floats(1.0, wire.TIME_LIMIT_S)
