@@ -11,6 +11,7 @@ import time
 import numpy as np
 
 from .. import frames, keys, wire
+from ..ratelimit import BURST_S, RateLimiter
 from .base import MocapSource, Pose
 
 log = logging.getLogger("companion.mocap")
@@ -75,6 +76,11 @@ class VehicleMocap(MocapSource):
         return Pose(st.time, self.clock(), st.position + self.origin, np.array([1.0, 0.0, 0.0, 0.0]), v)
 
 
+#: poses a second one body's key may bring before the rest are dropped undecoded (mocap systems stream at
+#: most a few hundred): a flood on the key costs a bucket check per sample, not a decode and a forward.
+MOCAP_RATE_MAX = 1000.0
+
+
 class ZenohMocap(MocapSource):
     """MOCAP messages for this agent over the transport, converted to ENU.
     ``on_pose`` (if given) is called with each accepted pose, e.g. to forward
@@ -91,6 +97,7 @@ class ZenohMocap(MocapSource):
         self.future_tolerance = future_tolerance
         self._latest: Pose | None = None
         self._lock = threading.Lock()
+        self.limit = RateLimiter(MOCAP_RATE_MAX, MOCAP_RATE_MAX * BURST_S, max_keys=1)
         self.received = 0
         self.on_pose = on_pose
 
@@ -105,6 +112,9 @@ class ZenohMocap(MocapSource):
             self._take(key, payload, recv_time)
 
     def _take(self, key: str, payload: bytes, recv_time: float) -> None:
+        if not self.limit.allow(None, recv_time):
+            self.drops.record("rate_limited")
+            return
         msg, reason = wire.safe_decode(wire.Kind.MOCAP, payload, expected_id=keys.agent_id(key), now=recv_time,
                                        future_tolerance=self.future_tolerance, drops=self.drops)
         if msg is None:
