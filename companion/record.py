@@ -21,9 +21,9 @@ Design, for a record that survives what a flight can do to it:
   them in the file, so a slow SD card never stalls the control loop.
 * An event or a health message wakes the writer at once; ticks wait for it
   to wake on its own, every ``batch_interval`` (0.25 s: 5 ticks at 20 Hz).
-  Each wake-up of a thread costs 0.1-0.3 ms of CPU on a virtual machine, and
-  waking the writer for every tick was a fifth of a daemon's CPU
-  (README, Benchmarks). Each batch becomes its own uncompressed MCAP chunk,
+  Each wake-up of a thread costs 0.1-0.3 ms of CPU on a virtual machine:
+  waking the writer for every tick was about a fifth of a daemon's CPU
+  samples in a profile (README, Benchmarks). Each batch becomes its own uncompressed MCAP chunk,
   handed to the OS at once: a process killed with SIGKILL loses at most the
   last ``batch_interval`` of ticks, and no event. The file is also fsync'ed
   every ``fsync_interval`` seconds (power loss).
