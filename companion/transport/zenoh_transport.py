@@ -370,16 +370,10 @@ class ZenohTransport(Transport):
 
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh callback thread
             t = clock()
-            try:
-                if len(sample.payload) > MAX_PAYLOAD:  # before copying it: a flood of these costs no memory
-                    self._count("dropped_oversize")
-                    return
-                key = str(sample.key_expr)
-                data = sample.payload.to_bytes()
-            except Exception:  # noqa: BLE001 - never raise into zenoh
-                self._count("callback_errors")
+            got = self._sample_bytes(sample)
+            if got is None:
                 return
-            self._count("received")
+            key, data = got
             if latest:  # every sample while the loop keeps up; past a backlog, the newest per key only
                 with pending_lock:
                     flood = inflight[0] >= LATEST_BACKLOG
@@ -403,15 +397,7 @@ class ZenohTransport(Transport):
             except RuntimeError:  # the loop is closed: nobody left to hand it to
                 self._count("dropped_loop_closed")
 
-        try:
-            sub = session.declare_subscriber(key_expr, on_sample, allowed_origin=origin)
-        except Exception as exc:
-            raise TransportError(f"cannot subscribe to {key_expr!r}: {_zmsg(exc)}") from None
-        with self._lock:
-            if self._session is None:  # closed meanwhile
-                sub.undeclare()
-                raise TransportError(f"subscribe {key_expr!r}: the transport was closed")
-            self._subscribers.append(sub)
+        self._declare(session, key_expr, on_sample, allowed_origin=origin)
 
     def subscribe_direct(self, key_expr: str, handler: Handler) -> None:
         """``handler`` runs on zenoh's own thread as each sample arrives (``indirect=False``): no Python thread
@@ -421,25 +407,29 @@ class ZenohTransport(Transport):
 
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread
             t = clock()
-            try:
-                if len(sample.payload) > MAX_PAYLOAD:
-                    self._count("dropped_oversize")
-                    return
-                key, data = str(sample.key_expr), sample.payload.to_bytes()
-            except Exception:  # noqa: BLE001 - never raise into zenoh
-                self._count("callback_errors")
-                return
-            self._count("received")
-            if self._session is None:
-                return
-            try:
-                handler(key, data, t)
-            except Exception:  # noqa: BLE001
-                self._count("callback_errors")
-                _log.exception("direct subscriber handler for %r raised", key)
+            got = self._sample_bytes(sample)
+            if got is not None:
+                self._dispatch(handler, *got, t)
 
+        self._declare(session, key_expr, _callback(on_sample, None))
+
+    def _sample_bytes(self, sample: zenoh.Sample) -> tuple[str, bytes] | None:  # zenoh thread
+        """(key, payload bytes) of a sample, counted as received; None (counted) for one too large to copy."""
         try:
-            sub = session.declare_subscriber(key_expr, _callback(on_sample, None))
+            if len(sample.payload) > MAX_PAYLOAD:  # before copying it: a flood of these costs no memory
+                self._count("dropped_oversize")
+                return None
+            key, data = str(sample.key_expr), sample.payload.to_bytes()
+        except Exception:  # noqa: BLE001 - never raise into zenoh
+            self._count("callback_errors")
+            return None
+        self._count("received")
+        return key, data
+
+    def _declare(self, session, key_expr: str, callback, **kw) -> None:
+        """Declare a subscriber and keep it for close(); TransportError if zenoh refuses or we were closed."""
+        try:
+            sub = session.declare_subscriber(key_expr, callback, **kw)
         except Exception as exc:
             raise TransportError(f"cannot subscribe to {key_expr!r}: {_zmsg(exc)}") from None
         with self._lock:
@@ -448,7 +438,7 @@ class ZenohTransport(Transport):
                 raise TransportError(f"subscribe {key_expr!r}: the transport was closed")
             self._subscribers.append(sub)
 
-    def _dispatch(self, handler: Handler, key: str, data: bytes, t: float) -> None:  # loop thread
+    def _dispatch(self, handler: Handler, key: str, data: bytes, t: float) -> None:  # loop thread, or zenoh's (direct)
         if self._session is None:
             return
         try:
