@@ -1294,8 +1294,9 @@ LAYOUTS: Final[Mapping[Kind, Layout]] = {kind: cls.LAYOUT for kind, cls in _CLAS
 
 
 class _FastCodec:
-    """:func:`decode` (and :meth:`_Base.encode`) of one fixed-size kind (STATE, MOCAP, TIMESYNC_RESPONSE) in one ``struct`` call and
-    one pass of comparisons over the raw values, planned once from the kind's :class:`Layout` tables.
+    """:func:`decode` (and :meth:`_Base.encode`) of one fixed-size kind (STATE, MOCAP, TIMESYNC_RESPONSE) in
+    one ``struct`` call and one pass of comparisons over the raw values, planned once from the kind's
+    :class:`Layout` tables.
 
     It only ever *accepts*: :meth:`decode` returns the message that the table-driven path would return,
     or None for anything it does not accept at once, which :func:`decode` then hands to the table-driven
@@ -1316,9 +1317,9 @@ class _FastCodec:
         self.units: list[tuple[int, int, float]] = []  # raw[i:i+n] has norm 1 within tol
         self.nan_none: list[int] = []  # NaN is None, else finite
         self.stamps: list[int] = []
-        self.fields: list[tuple[str, int, int, Any]] = []  # (attribute, index, count, convert or None)
-        self.int_vectors: set[int] = set()  # vectors of an integer type, stored as floats (Field.normalise)
-        self.types: list[tuple[str, int, type, bool]] = []  # encode: (attribute, count, its type, None allowed)
+        #: each attribute: (name, index, count, the type decode gives it, convert the raw value or None,
+        #: NaN is None, a vector of an integer type stored as floats (Field.normalise))
+        self.fields: list[tuple[str, int, int, type, Any, bool, bool]] = []
         self.sender = -1
         i = 0
         for layout in (HEADER_LAYOUT, cls.LAYOUT):
@@ -1331,11 +1332,9 @@ class _FastCodec:
                 if c.stored:
                     convert = (c.enum if isinstance(c, Member) else c.flags if isinstance(c, Flags)
                                else bool if isinstance(c, _Bool) else None)
-                    self.fields.append((f.name, i, n, convert))
-                    self.types.append((f.name, n, convert or (float if f.code in "df" else int),
-                                       type(c) is Finite and c.nan_is_none))
-                    if n > 1 and f.code not in "df":
-                        self.int_vectors.add(i)
+                    real = f.code in "df"
+                    self.fields.append((f.name, i, n, convert or (float if real else int), convert,
+                                        type(c) is Finite and c.nan_is_none, n > 1 and not real))
                 i += n
 
     def _plan(self, c: Check, f: Field, i: int, n: int) -> bool:
@@ -1399,12 +1398,12 @@ class _FastCodec:
                     return None
         msg = object.__new__(self.cls)
         values = msg.__dict__
-        for name, j, n, convert in self.fields:
+        for name, j, n, _, convert, nan_none, int_vector in self.fields:
             if n > 1:
-                values[name] = tuple(map(float, raw[j:j + n])) if j in self.int_vectors else raw[j:j + n]
+                values[name] = tuple(map(float, raw[j:j + n])) if int_vector else raw[j:j + n]
             elif convert is not None:
                 values[name] = convert(raw[j])
-            elif j in self.nan_none and math.isnan(raw[j]):
+            elif nan_none and math.isnan(raw[j]):
                 values[name] = None
             else:
                 values[name] = raw[j]
@@ -1419,7 +1418,7 @@ class _FastCodec:
         :meth:`decode`; None otherwise (then :meth:`_Base.encode` validates field by field and says why)."""
         values = msg.__dict__
         flat: list[Any] = [MAGIC, VERSION, self.kind]
-        for name, n, t, none_ok in self.types:
+        for name, _, n, t, _, none_ok, _ in self.fields:
             v = values[name]
             if n > 1:
                 if type(v) is not tuple or len(v) != n or any(type(x) is not t for x in v):
