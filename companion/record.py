@@ -23,10 +23,10 @@ Design, for a record that survives what a flight can do to it:
   to wake on its own, every ``batch_interval`` (0.25 s: 5 ticks at 20 Hz).
   Each wake-up of a thread costs 0.1-0.3 ms of CPU on a virtual machine:
   waking the writer for every tick was about a fifth of a daemon's CPU
-  samples in a profile (README, Benchmarks). Each batch becomes its own uncompressed MCAP chunk,
-  handed to the OS at once: a process killed with SIGKILL loses at most the
-  last ``batch_interval`` of ticks, and no event. The file is also fsync'ed
-  every ``fsync_interval`` seconds (power loss).
+  samples in a profile (README, Benchmarks). Each batch becomes its own
+  uncompressed MCAP chunk, handed to the OS at once: a process killed with
+  SIGKILL loses at most the last ``batch_interval`` of ticks, and no event.
+  The file is also fsync'ed every ``fsync_interval`` seconds (power loss).
 * Disk trouble (any OSError, e.g. a full or removed card) is logged once at
   error level and every later message is dropped and counted: nothing is
   ever raised into the control loop. ``ok``, ``error`` and ``dropped`` tell.
