@@ -24,9 +24,9 @@ import logging
 import numpy as np
 
 from .config import SwarmConfig
-from .core.formation import Formation, FormationSequence, sample, started_formation
+from .core.formation import Formation, FormationSequence, sample, started_formation, tracked_point
 from .core.protocol import agent_input
-from .core.reference import anchor, reference_step, tracking_setpoint
+from .core.reference import anchor, formation_jerk, reference_step, tracking_setpoint
 from .neighbours import NeighbourTable
 from .scenario import Scenario, build_formation
 
@@ -115,18 +115,29 @@ class FormationController:
         """h(kappa) = (h_p, h_v, h_a) of every agent. Sampled H_BLOCK samples at a time (one vectorised call
         costs what one sample does; the next ticks need the next samples) and cached with the last few
         (the neighbours' samples repeat)."""
+        return self._h_entry(kappa)[1]
+
+    def tracked(self, kappa: int) -> tuple[np.ndarray, np.ndarray]:
+        """(R4), control.mode reference: where each agent's vehicle is meant to be at kappa, its formation
+        position and tangent velocity at kappa T + shift (core.formation.tracked_point). A neighbour's
+        published state is compared with this, not with the sampled h (cached with h)."""
+        return self._h_entry(kappa)[2]
+
+    def _h_entry(self, kappa: int) -> tuple:
         kappa = max(kappa, 0)
         hit = self._h_cache.get(kappa)
         if hit is not None and hit[0] is self.formation:
-            return hit[1]
+            return hit
         ks = range(kappa, kappa + H_BLOCK)
         s = sample(self.formation, ks, self.T, exact=self.sc.exact)
+        tp, tv = (tracked_point(self.formation, ks, self.T, self.tracking.shift)
+                  if self.cfg.control.mode == "reference" else (s.hp, s.hv))
         keep = 2 * self.cfg.delays.tau_max + 8  # samples older than kappa that may still be asked for
         if len(self._h_cache) > keep + H_BLOCK:
             self._h_cache = {q: v for q, v in self._h_cache.items() if kappa - keep <= q < kappa}
         for i, q in enumerate(ks):
-            self._h_cache[q] = (self.formation, (s.hp[i], s.hv[i], s.ha[i]))
-        return self._h_cache[kappa][1]
+            self._h_cache[q] = (self.formation, (s.hp[i], s.hv[i], s.ha[i]), (tp[i], tv[i]))
+        return self._h_cache[kappa]
 
     def schedule_in_neighbours(self) -> list[int]:
         """Every agent j with a_ij > 0 in any graph of the schedule: whom this agent ever listens to."""
@@ -170,7 +181,8 @@ class FormationController:
                 info.update(k=e.sample.k, meas_time=e.sample.meas_time, delay_ms=e.sample.delay * 1e3,
                             p=e.sample.p, v=e.sample.v)
             if e.used:
-                hpj, hvj, _ = self.h(e.sample.k - self.k0)  # h_j at the sender's own sample
+                # h_j at the sender's own sample; in reference mode where j's vehicle is meant to be (R4)
+                hpj, hvj = self.tracked(e.sample.k - self.k0) if reference else self.h(e.sample.k - self.k0)[:2]
                 m = self.sigma[e.j - 1]  # the neighbour's slot
                 eps_n.append(np.array([e.sample.p[:d] - hpj[m], e.sample.v[:d] - hvj[m]]))
                 a.append(e.a)
@@ -183,7 +195,8 @@ class FormationController:
                 "eps": {"p": eps_i[0], "v": eps_i[1]},
                 "u": u, "neighbours": nb_info, "Df_local": float(np.linalg.norm(eps_i)), "kappa": kappa}
         if reference:
-            jerk = (self.h(kappa + 1)[2][self.slot] - ha[self.slot]) / self.T
+            jerk = formation_jerk(self.h(kappa - 1)[2][self.slot], ha[self.slot], self.h(kappa + 1)[2][self.slot],
+                                  self.T, self.tracking.shift)
             v_sp[:d], a_sp[:d], self._ref_integral = tracking_setpoint(
                 r_p, r_v, u, jerk, p3[:d], self._ref_integral, self.T, self.tracking)
             v_sp += self._velocity_bias(v3, v_vehicle)

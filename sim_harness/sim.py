@@ -35,9 +35,10 @@ from companion.core.formation import (
     FormationSequence,
     RigidFormation,
     sample,
+    tracked_point,
 )
 from companion.core.protocol import EdgeSet, ErrorHistory, protocol_input
-from companion.core.reference import Tracking, anchor, reference_step, tracking_setpoint
+from companion.core.reference import Tracking, anchor, formation_jerk, reference_step, tracking_setpoint
 from companion.scenario import Scenario
 
 from .plants import DoubleIntegrator, Multirotor, MultirotorParams
@@ -585,19 +586,27 @@ def _simulate_realistic(sc: Scenario, steps: int, *, params: MultirotorParams | 
     Df = np.empty(steps + 1)
     Df_rel = np.empty(steps + 1)
 
-    hs = sample(formation, np.arange(0, min(CHUNK, steps) + 2), T, exact=sc.exact)
+    use_ref = control == "reference"
+
+    def chunk(c0):
+        ks = np.arange(c0, min(c0 + CHUNK, steps) + 2)
+        # (R4): in reference mode a neighbour's error is taken against where its vehicle is meant to be
+        ht = tracked_point(formation, ks, T, tr.shift) if use_ref else None
+        return sample(formation, ks, T, exact=sc.exact), ht
+
+    hs, ht = chunk(0)
     c0 = 0
     meas_p, meas_v = vehicle.measure(rng)
-    eps = np.stack([meas_p - hs.hp[0], meas_v - hs.hv[0]], axis=1)
+    eps = np.stack([meas_p - (ht[0][0] if use_ref else hs.hp[0]), meas_v - (ht[1][0] if use_ref else hs.hv[0])], axis=1)
     hist = ErrorHistory(eps, sc.tau_max)
-    use_ref = control == "reference"
     if use_ref:
         r_p, r_v = meas_p.copy(), meas_v.copy()
         integral = np.zeros_like(r_p)
+        ha_prev = hs.ha[0]  # h_ia(k - 1) for formation_jerk; none before k = 0
     for k in range(steps):
         if k - c0 >= CHUNK:
             c0 = k
-            hs = sample(formation, np.arange(c0, min(c0 + CHUNK, steps) + 2), T, exact=sc.exact)
+            hs, ht = chunk(c0)
             if progress:
                 progress(k)
         j = k - c0
@@ -616,9 +625,10 @@ def _simulate_realistic(sc: Scenario, steps: int, *, params: MultirotorParams | 
         if record:
             U[k] = u
         if use_ref:
-            v_sp, u_ff, integral = tracking_setpoint(r_p, r_v, u, (hs.ha[j + 1] - hs.ha[j]) / T, meas_p,
-                                                     integral, T, tr)
+            jerk = formation_jerk(ha_prev, hs.ha[j], hs.ha[j + 1], T, tr.shift)
+            v_sp, u_ff, integral = tracking_setpoint(r_p, r_v, u, jerk, meas_p, integral, T, tr)
             r_p, r_v = reference_step(r_p, r_v, u, T)
+            ha_prev = hs.ha[j]
         else:
             v_sp, u_ff = meas_v + T * u, u  # velocity the double integrator would reach at k+1
         if limits is not None:
@@ -626,7 +636,10 @@ def _simulate_realistic(sc: Scenario, steps: int, *, params: MultirotorParams | 
         vehicle.step(v_sp, u_ff)
         p, v = vehicle.p.copy(), vehicle.v.copy()
         meas_p, meas_v = vehicle.measure(rng)
-        hist.push(np.stack([meas_p - hs.hp[j + 1], meas_v - hs.hv[j + 1]], axis=1))
+        if use_ref:
+            hist.push(np.stack([meas_p - ht[0][j + 1], meas_v - ht[1][j + 1]], axis=1))
+        else:
+            hist.push(np.stack([meas_p - hs.hp[j + 1], meas_v - hs.hv[j + 1]], axis=1))
     j = steps - c0
     Df[steps], Df_rel[steps] = _errors(np.stack([p - hs.hp[j], v - hs.hv[j]], axis=1))
     if record:

@@ -225,6 +225,19 @@ def sample(formation: Formation, k, T: float, *, exact: bool = True) -> Formatio
     return FormationSamples(k=k, hp=p0, hv=hv0, ha=(hv1 - hv0) / T)
 
 
+def tracked_point(formation: Formation, k, T: float, shift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Where a vehicle that tracks its reference exactly is at samples k (``control.mode: reference``, (R4)).
+
+    A smooth vehicle that flies its formation offset p_i(t) led by ``shift``
+    s is at p_i(kT + s) with the tangent velocity dp_i/dt (kT + s), not at
+    [h_ip(k), h_iv(k)]: with exact sampling h_iv(k) is the secant velocity,
+    which no smooth vehicle matches at the same instant as h_ip(k). Returns
+    (positions, velocities), each (K, N, D).
+    """
+    t = np.atleast_1d(np.asarray(k, dtype=np.int64)) * T + shift
+    return formation.positions(t), formation.velocities(t)
+
+
 def feasibility_defect(hp: np.ndarray, hv: np.ndarray, T: float) -> np.ndarray:
     """Residual of condition (10): h_ip(k+1) - h_ip(k) - T h_iv(k).
 

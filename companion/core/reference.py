@@ -103,18 +103,41 @@ def anchor(p_r: np.ndarray, v_r: np.ndarray, p: np.ndarray, v: np.ndarray, radiu
     return p_out, v_out, pp | pv
 
 
+def formation_jerk(ha_prev: np.ndarray, ha: np.ndarray, ha_next: np.ndarray, T: float, shift: float) -> np.ndarray:
+    """The formation's jerk at t_k + T/2 + shift, the time (R2) needs it at.
+
+    h_ia(k) is the acceleration at t_k + T (model (1)), so (h_ia(k) - h_ia(k-1)) / T
+    is the jerk at t_k + T/2 and (h_ia(k+1) - h_ia(k)) / T the jerk at t_k + 3T/2;
+    the shift interpolates between them (extrapolates beyond T).
+    """
+    back = (ha - ha_prev) / T
+    return back + (shift / T) * ((ha_next - ha) / T - back)
+
+
 def tracking_setpoint(p_r: np.ndarray, v_r: np.ndarray, u: np.ndarray, j: np.ndarray, p: np.ndarray,
                       integral: np.ndarray, T: float, tr: Tracking) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(R1), (R2): the velocity and acceleration setpoints that make the vehicle track r.
 
-    ``j`` is the formation jerk (h_ia(k+1) - h_ia(k)) / T.
+    ``j`` is the formation's jerk at t_k + T/2 + shift (:func:`formation_jerk`).
     ``integral`` is the running sum of T (p_r - p), bounded so the integral
     term adds at most ``tr.i_max``; the updated sum is returned.
     Returns (v_sp, a_ff, integral).
+
+    The setpoints are held from t_k to t_k + T, so every feed-forward term
+    is taken at the middle of the hold, t_k + T/2, led by the shift s. In
+    model (1) v_r(k) is the velocity at t_k + T/2 (p_r moves by T v_r) and
+    u(k) the acceleration at t_k + T (v_r moves by T u). Hence (R0):
+
+        a_m = u - (T/2) j          acceleration at t_k + T/2
+        a_s = u + (s - T/2) j      acceleration at t_k + T/2 + s
+        e   = p_r + s v_r + (s^2 - s T)/2 u - p      (the point r(t_k + s))
     """
-    err = p_r + tr.shift * v_r + 0.5 * tr.shift ** 2 * u - p
+    s = tr.shift
+    a_m = u - (0.5 * T) * j
+    a_s = u + (s - 0.5 * T) * j
+    err = p_r + s * v_r + (0.5 * s * (s - T)) * u - p
     if tr.ki > 0:
         lim = tr.i_max / tr.ki
         integral = np.clip(integral + T * err, -lim, lim)
-    v_sp = v_r + (tr.lead + tr.shift) * u + tr.kp * err + tr.ki * integral
-    return v_sp, tr.ff * u + tr.jerk * j + tr.drag * (v_r + (tr.shift + tr.jerk) * u), integral
+    v_sp = v_r + (tr.lead + s) * a_m + tr.kp * err + tr.ki * integral
+    return v_sp, tr.ff * a_s + tr.jerk * j + tr.drag * (v_r + s * a_m + tr.jerk * a_s), integral

@@ -52,9 +52,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..models.multirotor import AxisModel, MultirotorParams, linear_axis
-from .formation import Formation, sample
+from .formation import Formation, sample, tracked_point
 from .protocol import Gains
-from .reference import Tracking, reference_step, tracking_setpoint
+from .reference import Tracking, formation_jerk, reference_step, tracking_setpoint
 from .stability import _jsr_bounds, spectral_radius
 from .topology import Schedule
 
@@ -103,13 +103,16 @@ def snapshot_offsets(axis: AxisModel) -> tuple[int, ...]:
 
 @dataclass(frozen=True)
 class Forcing:
-    """The formation's part of one step, per agent and column (N, B): h_p(k), h_v(k), h_a(k) and the jerk
-    (h_a(k+1) - h_a(k)) / T."""
+    """The formation's part of one step, per agent and column (N, B): h_p(k), h_v(k), h_a(k), the jerk
+    (h_a(k) - h_a(k-1)) / T and, in reference mode, the tracked point (formation.tracked_point) that
+    the published errors are taken against (R4); None: h_p, h_v."""
 
     hp: np.ndarray
     hv: np.ndarray
     ha: np.ndarray
     jerk: np.ndarray
+    tp: np.ndarray | None = None
+    tv: np.ndarray | None = None
 
 
 class VehicleLoop:
@@ -196,8 +199,8 @@ class VehicleLoop:
         y = self.measure(Z)
         eps = y.copy()
         if f is not None:
-            eps[:, 0] -= f.hp
-            eps[:, 1] -= f.hv
+            eps[:, 0] -= f.hp if f.tp is None else f.tp
+            eps[:, 1] -= f.hv if f.tv is None else f.tv
         if self.mode == "reference":
             own = R[:, :2].copy()
             if f is not None:
@@ -479,6 +482,8 @@ def predict(loops, schedule: Schedule, tau: np.ndarray, tau_max: int, gains: lis
     for a, lp in enumerate(per_axis):
         groups.setdefault(id(lp), (lp, []))[1].append(a)
     hs = sample(formation, np.arange(steps + 2), T, exact=exact)
+    tracked = {key: tracked_point(formation, np.arange(steps + 2), T, lp.tracking.shift)
+               for key, (lp, _) in groups.items() if lp.mode == "reference"}
     cps = [Coupling.of(g.A, tau, tau_max) for g in schedule.graphs]
     gi = schedule.graph_index(np.arange(steps))
     gain_cols = {}
@@ -487,8 +492,9 @@ def predict(loops, schedule: Schedule, tau: np.ndarray, tau_max: int, gains: lis
         m = len(axes)
         gain_cols[key] = tuple(np.repeat(np.array([getattr(g, name) for g in gl], dtype=float), m)
                                for name in ("k11", "k12", "k21", "k22"))
-        state[key] = lp.initial_state(_cols(p0, axes, C), _cols(v0, axes, C), _cols(hs.hp[0], axes, C),
-                                      _cols(hs.hv[0], axes, C))
+        tp, tv = tracked[key] if key in tracked else (hs.hp, hs.hv)
+        state[key] = lp.initial_state(_cols(p0, axes, C), _cols(v0, axes, C), _cols(tp[0], axes, C),
+                                      _cols(tv[0], axes, C))
     Df = np.empty((steps + 1, C))
     Df_rel = np.empty((steps + 1, C))
     peak_a = np.zeros(C)
@@ -509,10 +515,12 @@ def predict(loops, schedule: Schedule, tau: np.ndarray, tau_max: int, gains: lis
     with np.errstate(over="ignore", invalid="ignore"):
         for i in range(steps):
             score(i)
-            jerk = (hs.ha[i + 1] - hs.ha[i]) / T
             for key, (lp, axes) in groups.items():
+                jerk = formation_jerk(hs.ha[max(i - 1, 0)], hs.ha[i], hs.ha[i + 1], T, lp.tracking.shift)
+                tp, tv = (_cols(tracked[key][0][i], axes, C), _cols(tracked[key][1][i], axes, C)) \
+                    if key in tracked else (None, None)
                 f = Forcing(_cols(hs.hp[i], axes, C), _cols(hs.hv[i], axes, C), _cols(hs.ha[i], axes, C),
-                            _cols(jerk, axes, C))
+                            _cols(jerk, axes, C), tp, tv)
                 state[key] = lp.step(state[key], cps[gi[i]], gain_cols[key], f)
         score(steps)
     return Prediction(np.arange(steps + 1) * T, Df, Df_rel, peak_a, peak_v)

@@ -136,8 +136,28 @@ def test_drag_feed_forward_holds_a_1_rad_s_circle_on_the_plant_fitted_to_sitl():
         return float(simulate(sc, steps, plant="realistic", params=params, control="reference", tracking=tr,
                               record=False).Df[-last:].max())
 
-    assert df(0.99) < 0.07  # 0.050 (README)
+    assert df(0.99) < 0.05  # 0.037 (README)
     assert df(0.0) > 0.3  # the drag unpaid: the vehicles fall behind and inside
+
+
+def test_reference_mode_holds_a_2_rad_s_circle_within_the_issue_target_on_the_plant_fitted_to_sitl():
+    from companion.config import load_config
+    from companion.core.reference import Tracking
+    from companion.scenario import build
+    from sim_harness.plants import MultirotorParams
+    from tests.conftest import EXAMPLES
+
+    cfg = load_config(EXAMPLES / "paper_section4.yaml")
+    cfg = cfg.model_copy(update={"formation": cfg.formation.model_copy(update={"omega": 2.0}),
+                                 "gains": cfg.gains.model_copy(update=dict(k11=-1.0, k12=-1.5))})
+    sc = build(cfg)
+    params = MultirotorParams(attitude_time_constant=0.2783, drag=0.9902)  # examples/plants/px4_v1.16_sih.yaml
+    tr = Tracking.for_vehicle(params.vel_d_acc, params.attitude_time_constant, drag=params.drag, kp=1.0, ki=0.0,
+                              shift=0.0125)
+    res = simulate(sc, int(40 / sc.T), plant="realistic", params=params, control="reference", tracking=tr,
+                   record=False)
+    # issue [2 of 5]: <= 0.10 (0.094 here; 0.24 with the feed-forward taken at the start of the hold)
+    assert res.Df[-int(10 / sc.T):].max() <= 0.10
 
 
 def test_reference_mode_on_the_ideal_plant_is_the_paper_reproduction():

@@ -23,6 +23,7 @@ from companion.core.formation import (
     polygon,
     sample,
     smootherstep,
+    tracked_point,
     wedge,
 )
 
@@ -379,3 +380,15 @@ def test_a_rigid_entry_starts_at_rest_and_ends_on_the_shape():
     assert np.abs(s.hv[0]).max() < 1e-3 and np.abs(s.ha[0]).max() < 0.05  # no jump in the velocity asked
     after = sample(shape, np.arange(160, 240), T, exact=True)
     assert np.allclose(s.hp[160:], after.hp, atol=1e-12) and np.allclose(s.hv[160:], after.hv, atol=1e-12)
+
+
+def test_tracked_point_is_the_formation_and_its_tangent_velocity_led_by_the_shift():
+    f = circle(4, 1.0, 2.0)
+    T, s = 0.05, 0.0125
+    tp, tv = tracked_point(f, [0, 7], T, s)
+    t = np.array([0.0, 7 * T]) + s
+    assert tp == pytest.approx(f.positions(t))
+    assert tv == pytest.approx(f.velocities(t))
+    h = sample(f, [7], T)
+    # not the sampled h: the secant h_iv(k) is the tangent half a sample later
+    assert np.abs(tv[1] - h.hv[0]).max() > 0.02  # 0.036: w |v| (T/2 - s)

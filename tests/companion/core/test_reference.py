@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from companion.core.reference import Tracking, anchor, reference_step, tracking_setpoint
+from companion.core.reference import Tracking, anchor, formation_jerk, reference_step, tracking_setpoint
 
 
 def test_reference_step_is_the_double_integrator_of_model_1():
@@ -33,11 +33,44 @@ def test_anchor_bounds_the_velocity_gap_too():
 
 def test_tracking_setpoint_on_the_reference_is_the_feed_forward_alone():
     tr = Tracking(kp=1.5, ki=0.3, ff=1.2, jerk=0.25)
+    j = np.array([0.0, -0.125])
     v_sp, a_ff, integral = tracking_setpoint(np.array([1.0, 0.0]), np.array([0.0, 0.5]), np.array([-0.25, 0.0]),
-                                             np.array([0.0, -0.125]), np.array([1.0, 0.0]), np.zeros(2), 0.05, tr)
+                                             j, np.array([1.0, 0.0]), np.zeros(2), 0.05, tr)
     assert v_sp == pytest.approx([0.0, 0.5])
-    assert a_ff == pytest.approx([1.2 * -0.25, 0.25 * -0.125])
+    # u is the acceleration at t_k + T: taken back to the middle of the hold, u - (T/2) j
+    assert a_ff == pytest.approx(1.2 * (np.array([-0.25, 0.0]) - 0.025 * j) + 0.25 * j)
     assert integral == pytest.approx([0.0, 0.0])
+
+
+def _circle_samples(w, T, k):
+    """p_r, v_r, u of model (1) on the exact-sampled unit circle at sample k, and h_ia(k-1), h_ia(k+1)."""
+    p = lambda q: np.array([np.cos(w * q * T), np.sin(w * q * T)])  # noqa: E731
+    v = lambda q: (p(q + 1) - p(q)) / T  # noqa: E731
+    u = lambda q: (v(q + 1) - v(q)) / T  # noqa: E731
+    return p(k), v(k), u(k), u(k - 1), u(k + 1)
+
+
+def test_formation_jerk_is_the_jerk_at_the_middle_of_the_hold_led_by_the_shift():
+    w, T, s, k = 2.0, 0.05, 0.0125, 7
+    _, _, u, u_prev, u_next = _circle_samples(w, T, k)
+    t = k * T + T / 2 + s
+    exact = w ** 3 * np.array([np.sin(w * t), -np.cos(w * t)])
+    assert np.abs(formation_jerk(u_prev, u, u_next, T, s) - exact).max() < 0.01 * w ** 3
+
+
+def test_feed_forward_inverts_the_vehicle_at_the_middle_of_the_hold():
+    # the setpoints are held over [t_k, t_k + T): each term must be the exact inversion at t_k + T/2 + s
+    w, T, s, k = 2.0, 0.05, 0.0125, 7
+    ff, tau, drag = 1.2, 0.28, 1.0
+    p_r, v_r, u, u_prev, u_next = _circle_samples(w, T, k)
+    tr = Tracking(kp=0.0, ki=0.0, shift=s, ff=ff, jerk=tau, drag=drag)
+    v_sp, a_ff, _ = tracking_setpoint(p_r, v_r, u, formation_jerk(u_prev, u, u_next, T, s), p_r, np.zeros(2), T, tr)
+    t = k * T + T / 2 + s
+    qd = w * np.array([-np.sin(w * t), np.cos(w * t)])
+    qdd = -w * w * np.array([np.cos(w * t), np.sin(w * t)])
+    need = ff * qdd + tau * (-w * w * qd) + drag * (qd + tau * qdd)
+    assert np.abs(v_sp - qd).max() < 1e-3
+    assert np.abs(a_ff - need).max() < 0.02  # the hold-start law (u, and the jerk at t_k + 3T/2) was 0.22 off
 
 
 def test_tracking_setpoint_steers_back_to_the_reference():
@@ -60,8 +93,9 @@ def test_shift_tracks_the_reference_ahead_in_time():
     tr = Tracking(kp=1.0, ki=0.0, shift=0.1, ff=1.0, jerk=0.0)
     v_sp, _, _ = tracking_setpoint(np.zeros(2), np.array([1.0, 0.0]), np.array([0.0, 2.0]), np.zeros(2),
                                    np.zeros(2), np.zeros(2), 0.05, tr)
-    # r(t + 0.1) = [0.1, 0.01], [1, 0.2]: v_sp = v + shift u + kp (p_r + shift v_r + shift^2 u / 2 - p)
-    assert v_sp == pytest.approx([1.0 + 0.1, 0.2 + 0.01])
+    # the smooth path through p_r = 0 with velocity v_r at t_k + T/2 has velocity v_r - (T/2) u = [1, -0.05]
+    # at t_k; 0.1 s on it is at [0.1, -0.005 + 0.01]. v_sp = v_r + shift u + kp (that point - p)
+    assert v_sp == pytest.approx([1.0 + 0.1, 0.2 + 0.005])
 
 
 def test_for_vehicle_inverts_the_velocity_d_term_and_the_attitude_lag():
@@ -75,6 +109,7 @@ def test_drag_feed_forward_pays_the_drag_at_the_velocity_led_by_shift_and_lag():
     _, a_ff, _ = tracking_setpoint(np.zeros(2), v_r, u, np.zeros(2), np.zeros(2), np.zeros(2), 0.05, tr)
     _, a_nodrag, _ = tracking_setpoint(np.zeros(2), v_r, u, np.zeros(2), np.zeros(2), np.zeros(2), 0.05,
                                        Tracking(kp=1.0, ki=0.0, shift=0.1, ff=1.0, jerk=0.2))
+    # u (j = 0) is the acceleration at every time: the drag at v_r led by shift and lag
     assert a_ff - a_nodrag == pytest.approx(0.9 * (v_r + (0.1 + 0.2) * u))
 
 
