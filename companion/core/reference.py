@@ -21,25 +21,35 @@ only the weak K2 coupling closes through the neighbours' real vehicles.
 The vehicle tracks r_i with velocity + acceleration setpoints (PX4's own
 velocity loop runs inside; the position loop is ours, on mocap):
 
-    v_sp = v_r + (lead + s) u_i + kp e_i + ki sum T e_i                 (R1)
-    e_i  = p_r + s v_r + s^2 u_i / 2 - p_i
-    a_ff = ff u_i + jerk j_i + drag (v_r + (s + jerk) u_i)              (R2)
+    v_sp = v_r + (lead + s) a_m + kp e_i + ki sum T e_i                 (R1)
+    e_i  = p_r + s v_r + (s^2 - s T)/2 u_i - p_i
+    a_ff = ff a_s + jerk j_i + drag (v_r + s a_m + jerk a_s)            (R2)
+
+PX4 holds each setpoint from t_k to t_k + T, so every term is taken at the
+middle of the hold, led by the shift s (R0): in model (1) v_r(k) is the
+velocity at t_k + T/2 and u_i(k) the acceleration at t_k + T, so
+a_m = u_i - (T/2) j_i is the acceleration at t_k + T/2 and
+a_s = u_i + (s - T/2) j_i at t_k + T/2 + s; j_i is the formation's jerk at
+t_k + T/2 + s (:func:`formation_jerk`; known ahead, free of the neighbours'
+noise).
 
 (R2) inverts the vehicle's velocity loop: PX4's velocity PID subtracts
 D times the measured acceleration (MPC_XY_VEL_D_ACC), so ff = 1 + D gives
-back u_i, and the attitude lag (time constant tau_a) is undone by leading
-the acceleration by its derivative, the jerk j_i = (h_ia(k+1) - h_ia(k)) / T
-of the formation (known ahead; the reference's own jerk would carry the
-neighbours' noise): jerk = tau_a. The airframe's drag (-drag v per unit
-mass, which PX4's loop does not know of; its integral takes it out only at
-a constant velocity) is paid ahead: at the velocity being tracked, led by
-the same attitude lag, v_r(t + s + tau_a) ~ v_r + (s + tau_a) u_i.
-``lead`` instead previews the velocity setpoint, v_r(t + lead) ~ v_r +
-lead u_i, for a vehicle whose loop is not known. ``Tracking.for_vehicle`` derives ff and jerk from a plant's
-parameters (fitted to PX4 by ``sim-harness fit``). ``shift`` s makes the
-vehicle track r(t + s) instead of r(t): the lag a vehicle shows beyond the
-model (PX4 SITL: about 0.45 s along the track) is taken out by tracking
-that far ahead.
+back the acceleration, and the attitude lag (time constant tau_a) is undone
+by leading the acceleration by its derivative: jerk = tau_a. The airframe's
+drag (-drag v per unit mass, which PX4's loop does not know of; its
+integral takes it out only at a constant velocity) is paid ahead: at the
+velocity being tracked, led by the same attitude lag. ``lead`` instead
+previews the velocity setpoint, v_r(t + lead) ~ v_r + lead u_i, for a
+vehicle whose loop is not known. ``Tracking.for_vehicle`` derives ff and
+jerk from a plant's parameters (fitted to PX4 by ``sim-harness fit``).
+``shift`` s makes the vehicle track r(t + s) instead of r(t); half a sample
+trades the exact-sampled h_iv(k), a secant velocity, against h_ip(k)
+(docs/control.md).
+
+A neighbour's published (measured) state is compared with where its vehicle
+is meant to be, its formation position and tangent velocity at kT + s
+(``core.formation.tracked_point``, (R4)), not with the sampled h_j.
 
 The reference stays anchored to the vehicle: after each step p_r is pulled
 back to within ``anchor`` metres of the measured position and v_r to within
