@@ -32,6 +32,7 @@ TLS is rustls's. Nothing here is hand-written crypto.
 from __future__ import annotations
 
 import datetime
+import importlib
 import ipaddress
 import json
 import os
@@ -41,11 +42,25 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
-from cryptography import x509
-from cryptography.exceptions import InvalidSignature
-from cryptography.hazmat.primitives import serialization
-from cryptography.hazmat.primitives.asymmetric import ed25519
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+class _Lazy:
+    """Module ``name``, imported at its first attribute access.
+
+    The cryptography package's Rust core costs a daemon about 10 MB of memory;
+    a swarm without ``security.enabled`` never touches it, so it is not loaded.
+    """
+
+    def __init__(self, name: str) -> None:
+        self._name = name
+
+    def __getattr__(self, attr: str):
+        return getattr(importlib.import_module(self._name), attr)
+
+
+x509 = _Lazy("cryptography.x509")
+serialization = _Lazy("cryptography.hazmat.primitives.serialization")
+ed25519 = _Lazy("cryptography.hazmat.primitives.asymmetric.ed25519")
+_exceptions = _Lazy("cryptography.exceptions")
 
 __all__ = [
     "GROUND", "MOCAP_BRIDGE", "ROUTER", "drone", "SecurityError", "Identity", "init_keys", "load_identity",
@@ -72,7 +87,7 @@ class SecurityError(RuntimeError):
 
 # ------------------------------------------------------------------ PKI
 def _name(cn: str) -> x509.Name:
-    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+    return x509.Name([x509.NameAttribute(x509.NameOID.COMMON_NAME, cn)])
 
 
 def _write(path: Path, data: bytes, private: bool) -> None:
@@ -139,8 +154,8 @@ def init_keys(directory: str | os.PathLike, agents: Iterable[int], *, hosts: Ite
                 .not_valid_before(now).not_valid_after(until)
                 .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
                 .add_extension(x509.SubjectAlternativeName(_san([n, *san])), critical=False)
-                .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                                      ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+                .add_extension(x509.ExtendedKeyUsage([x509.ExtendedKeyUsageOID.SERVER_AUTH,
+                                                      x509.ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
                 .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()),
                                critical=False)
                 .sign(ca_key, None))
@@ -185,9 +200,9 @@ def _read_cert(path: Path) -> x509.Certificate:
 def _verify_issued(cert: x509.Certificate, ca: x509.Certificate, path: Path, cn: str) -> None:
     try:
         cert.verify_directly_issued_by(ca)
-    except (ValueError, TypeError, InvalidSignature):
+    except (ValueError, TypeError, _exceptions.InvalidSignature):
         raise SecurityError(f"{path}: not issued by this swarm's CA ({ca.subject.rfc4514_string()})") from None
-    names = [a.value for a in cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)]
+    names = [a.value for a in cert.subject.get_attributes_for_oid(x509.NameOID.COMMON_NAME)]
     if names != [cn]:
         raise SecurityError(f"{path}: certificate is for {names[0] if names else '(no CN)'!r}, expected {cn!r}")
     now = datetime.datetime.now(datetime.timezone.utc)
@@ -362,7 +377,7 @@ class CommandVerifier:
             return None, "repeat"
         try:
             self._pub.verify(sig, _signed_bytes(self.prefix, body, counter))
-        except InvalidSignature:
+        except _exceptions.InvalidSignature:
             return None, "bad_signature"
         if counter <= self.last_counter:
             return None, "replayed"
