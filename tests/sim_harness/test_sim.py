@@ -117,18 +117,24 @@ def test_reference_mode_holds_the_paper_gains_that_direct_mode_loses_on_the_real
     assert ref.Df[-last:].max() < 0.05
 
 
-def test_drag_feed_forward_holds_a_1_rad_s_circle_on_the_plant_fitted_to_sitl():
+def _fitted_plant_circle(omega: float):
+    """The paper's Section 4 swarm on a 1 m circle at ``omega`` with k11 = -1, k12 = -1.5, and the plant
+    fitted to SITL (examples/plants/px4_v1.16_sih.yaml): (scenario, params)."""
     from companion.config import load_config
-    from companion.core.reference import Tracking
     from companion.scenario import build
     from sim_harness.plants import MultirotorParams
     from tests.conftest import EXAMPLES
 
     cfg = load_config(EXAMPLES / "paper_section4.yaml")
-    cfg = cfg.model_copy(update={"formation": cfg.formation.model_copy(update={"omega": 1.0}),
+    cfg = cfg.model_copy(update={"formation": cfg.formation.model_copy(update={"omega": omega}),
                                  "gains": cfg.gains.model_copy(update=dict(k11=-1.0, k12=-1.5))})
-    sc = build(cfg)
-    params = MultirotorParams(attitude_time_constant=0.28, drag=0.99)  # examples/plants/px4_v1.16_sih.yaml
+    return build(cfg), MultirotorParams(attitude_time_constant=0.2783, drag=0.9902)
+
+
+def test_drag_feed_forward_holds_a_1_rad_s_circle_on_the_plant_fitted_to_sitl():
+    from companion.core.reference import Tracking
+
+    sc, params = _fitted_plant_circle(1.0)
     steps, last = int(40 / sc.T), int(10 / sc.T)
 
     def df(drag: float) -> float:
@@ -141,17 +147,9 @@ def test_drag_feed_forward_holds_a_1_rad_s_circle_on_the_plant_fitted_to_sitl():
 
 
 def test_reference_mode_holds_a_2_rad_s_circle_within_the_issue_target_on_the_plant_fitted_to_sitl():
-    from companion.config import load_config
     from companion.core.reference import Tracking
-    from companion.scenario import build
-    from sim_harness.plants import MultirotorParams
-    from tests.conftest import EXAMPLES
 
-    cfg = load_config(EXAMPLES / "paper_section4.yaml")
-    cfg = cfg.model_copy(update={"formation": cfg.formation.model_copy(update={"omega": 2.0}),
-                                 "gains": cfg.gains.model_copy(update=dict(k11=-1.0, k12=-1.5))})
-    sc = build(cfg)
-    params = MultirotorParams(attitude_time_constant=0.2783, drag=0.9902)  # examples/plants/px4_v1.16_sih.yaml
+    sc, params = _fitted_plant_circle(2.0)
     tr = Tracking.for_vehicle(params.vel_d_acc, params.attitude_time_constant, drag=params.drag, kp=1.0, ki=0.0,
                               shift=0.0125)
     res = simulate(sc, int(40 / sc.T), plant="realistic", params=params, control="reference", tracking=tr,
