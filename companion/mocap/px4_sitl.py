@@ -32,9 +32,12 @@ resolves a tenth of a millimetre, and those steps, differentiated, were 0.1 m/s
 of velocity noise in the daemon's estimator and in EKF2's vision fusion. So
 each instance's position is de-quantized with the message's own ground-truth
 velocity (vx, vy, vz, 1 cm/s steps): a complementary filter that integrates
-the velocity over PX4's ``time_usec`` and pulls towards the measured position
+the velocity over the message's time and pulls towards the measured position
 with time constant :data:`SMOOTH_TAU` (:class:`TruthSmoother`). It adds no
-lag (the velocity is the truth's) and is reset on a gap or a jump.
+lag (the velocity is the truth's) and is reset on a gap or a jump. The time
+is PX4's ``time_usec`` where it is set; stock PX4 v1.16 leaves it 0 in this
+message (``streams/HIL_STATE_QUATERNION.hpp`` never fills it), and then it is
+the arrival time (monotonic) of the datagram.
 
 MAVLink is pymavlink's: its parser (one per sender address) and its encoder;
 only the socket is ours, because one socket serves every instance.
@@ -308,7 +311,10 @@ class Px4SitlSource(Source):
             except ValueError:  # an all-zero quaternion before PX4 has ground truth
                 inst.invalid += 1
                 return
-            p = inst.smoother.update(msg.time_usec * 1e-6, p, hil_velocity_enu(msg))
+            # stock PX4 v1.16 leaves time_usec 0 here (streams/HIL_STATE_QUATERNION.hpp never sets it): then the
+            # smoother runs on the arrival time; with 0 it saw no time pass and passed the 1 cm steps through
+            stamp = msg.time_usec * 1e-6 if msg.time_usec > 0 else mono
+            p = inst.smoother.update(stamp, p, hil_velocity_enu(msg))
             sink.on_pose(inst.body.agent, t, p, q)
         elif mtype == "COMMAND_ACK" and msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             with self._lock:

@@ -437,7 +437,8 @@ class Link:
             lat, lon, alt = self._ned_to_global(p)
             r, pi, y = self._attitude()
             mg = [int(round(max(-32767.0, min(32767.0, c / GRAVITY * 1000.0)))) for c in a]
-            send(M.hil_state_quaternion_encode(int((time.monotonic() - self._t0) * 1e6), self._quat(r, pi, y), 0.0,
+            # time_usec 0, as stock PX4 v1.16 sends it (its stream never sets the field)
+            send(M.hil_state_quaternion_encode(0, self._quat(r, pi, y), 0.0,
                                                0.0, self._yaw_rate, int(round(lat * 1e7)), int(round(lon * 1e7)),
                                                int(round(alt * 1000)), *(int(round(c * 100)) for c in v), 0, 0, *mg))
 

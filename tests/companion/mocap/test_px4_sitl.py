@@ -136,6 +136,35 @@ def test_the_smoother_takes_the_centimetre_steps_out_of_the_truth_without_lag():
     assert s.resets == 0
 
 
+def test_the_source_smooths_stock_px4_truth_whose_time_usec_is_zero():
+    # PX4 v1.16's HIL_STATE_QUATERNION stream never sets time_usec: the smoother must run on the arrival time
+    t, p, v, meas, vq = _circle()
+    cfg = config({"source": "px4-sitl", "origin": list(HOME), "connection": "udpin:127.0.0.1:14550"},
+                 agents=[{"id": 1}])
+    src = Px4SitlSource(cfg, Px4SitlSource.resolve(cfg))
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
+    poses = []
+
+    class Sink:
+        def on_pose(self, agent, when, pos, quat):
+            poses.append(np.array(pos))
+
+    north_per_deg = geodetic_to_enu(HOME[0] + 1.0, HOME[1], HOME[2], HOME)[1]
+    east_per_deg = geodetic_to_enu(HOME[0], HOME[1] + 1.0, HOME[2], HOME)[0]
+    for ti, q, vi in zip(t, p, vq):
+        lat, lon = HOME[0] + q[1] / north_per_deg, HOME[1] + q[0] / east_per_deg
+        m = enc.hil_state_quaternion_encode(0, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, round(lat * 1e7), round(lon * 1e7),
+                                            round((HOME[2] + q[2]) * 1000), round(vi[1] * 100), round(vi[0] * 100),
+                                            round(-vi[2] * 100), 0, 0, 0, 0, 0)
+        msg = mavlink.MAVLink(None).parse_buffer(m.pack(enc))[0]
+        src._handle(msg, ("127.0.0.1", 18570), 1000.0 + ti, 1000.0 + ti, Sink(), HOME)
+    out = np.array(poses)
+    settled = t > 2.0
+    raw = np.sqrt(np.mean(np.sum((meas - p)[settled] ** 2, axis=1)))
+    smooth = np.sqrt(np.mean(np.sum((out - p)[settled] ** 2, axis=1)))
+    assert smooth < raw / 3  # with time_usec taken as given (0: no time passes) it was the raw steps
+
+
 def test_the_smoother_starts_again_on_a_jump_a_gap_or_time_going_back():
     s = TruthSmoother()
     z = np.zeros(3)
