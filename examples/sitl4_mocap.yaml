@@ -77,8 +77,9 @@ mocap:
     source: px4-sitl
     rate_hz: 50          # what the daemons forward to EKF2 (vehicle.mocap_forward_hz); 100 cost the saturated SITL machine ~10 % of a core
     origin: [47.397742, 8.545594, 489.4]   # lat, lon, alt of the frame's origin (SIH's default home)
-  velocity_source: estimator # the slope of the poses (the hover then corrects PX4's own velocity estimate)
-  velocity_window: 0.15      # s: SITL's ground truth comes in 1 cm steps (lat/lon in 1e-7 deg)
+  velocity_source: estimator # from the poses (the hover then corrects PX4's own velocity estimate)
+  velocity_fit: quadratic    # no lag at a constant acceleration; in SITL Df 0.186-0.204 at w = 1 against 0.204-0.229 (slope)
+  velocity_window: 0.15      # s
 
 logging: {level: info, record: true, record_dir: records}
 
