@@ -342,7 +342,10 @@ class EkfOrigin(Strict):
                             "never: send none (GNSS, or set by hand)")
     latitude: Annotated[float, Field(ge=-90, le=90)] = Field(47.397742, description="deg (default: PX4 SITL's home)")
     longitude: Annotated[float, Field(ge=-180, le=180)] = Field(8.545594, description="deg")
-    altitude: Finite = Field(488.0, description="m AMSL")
+    altitude: Finite = Field(0.0, description="m AMSL. 0 (default): EKF2 v1.16 with vision-only height resets its "
+                                            "local height by the origin's altitude when vision height is lost, and "
+                                            "PX4's Hold then climbs (SITL, four short mocap outages: 5-7 m with 488 m, "
+                                            "none with 0). Indoors nothing else needs the altitude")
     delay: NonNeg = Field(2.0, description="s of valid local position before the origin is sent (sent earlier, "
                                            "before vision fusion starts, EKF2's height comes out wrong)")
 

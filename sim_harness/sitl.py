@@ -172,8 +172,10 @@ def derive_sitl_config(cfg: SwarmConfig, out: Path, port: int, origin, tls: bool
     data = harness_transport(cfg.model_dump(mode="json", exclude_none=True), out, port, tls)
     data["vehicle"] = {**data.get("vehicle", {}), "driver": "mavsdk", "connection": "udpin://0.0.0.0:14540",
                        "instance_ports": True, "mocap_forward": "vision_position"}
+    # the EKF origin at SIH's home, but at altitude 0 (EkfOrigin.altitude): with SIH's 489 m, a mocap outage
+    # reset EKF2's local z by +489 m and PX4's Hold climbed to 5-7 m (README)
     data["vehicle"]["ekf_origin"] = {**data["vehicle"].get("ekf_origin", {}), "mode": "auto",
-                                     "latitude": origin[0], "longitude": origin[1], "altitude": origin[2]}
+                                     "latitude": origin[0], "longitude": origin[1], "altitude": 0.0}
     for a in data["agents"]:
         a.get("vehicle", {}).pop("driver", None)
         a.get("vehicle", {}).pop("connection", None)

@@ -54,6 +54,17 @@ def test_spawn_points_take_the_configs_initial_positions():
     assert np.all(pts[:, 2] == 0.0)
 
 
+def test_the_ekf_origin_is_at_altitude_zero_and_the_bridge_keeps_sihs_home(tmp_path):
+    # with SIH's 489 m as the EKF origin's altitude, a mocap outage reset EKF2's z by +489 m and PX4's Hold
+    # climbed to 5-7 m (README); the bridge's ENU frame still needs SIH's home altitude
+    cfg = load_config(SITL_EXAMPLE)
+    home = (47.397742, 8.545594, 489.4)
+    data = sitl.derive_sitl_config(cfg, tmp_path, 7447, home, tls=False)
+    assert data["vehicle"]["ekf_origin"]["altitude"] == 0.0
+    assert data["vehicle"]["ekf_origin"]["latitude"] == home[0]
+    assert data["mocap"]["bridge"]["origin"][2] == home[2]
+
+
 def test_hover_wander_is_the_rms_distance_from_the_mean():
     t = np.linspace(0, 10, 1001)
     p = np.zeros((t.size, 3))
