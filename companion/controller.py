@@ -118,9 +118,9 @@ class FormationController:
         return self._h_entry(kappa)[1]
 
     def tracked(self, kappa: int) -> tuple[np.ndarray, np.ndarray]:
-        """(R4), control.mode reference: where each agent's vehicle is meant to be at kappa, its formation
-        position and tangent velocity at kappa T + shift (core.formation.tracked_point). A neighbour's
-        published state is compared with this, not with the sampled h (cached with h)."""
+        """What a neighbour's published state is compared with at kappa (cached with h): in control.mode
+        reference where each agent's vehicle is meant to be, its formation position and tangent velocity
+        at kappa T + shift (core.formation.tracked_point, (R4)); in direct mode h_p, h_v themselves."""
         return self._h_entry(kappa)[2]
 
     def _h_entry(self, kappa: int) -> tuple:
@@ -181,8 +181,7 @@ class FormationController:
                 info.update(k=e.sample.k, meas_time=e.sample.meas_time, delay_ms=e.sample.delay * 1e3,
                             p=e.sample.p, v=e.sample.v)
             if e.used:
-                # h_j at the sender's own sample; in reference mode where j's vehicle is meant to be (R4)
-                hpj, hvj = self.tracked(e.sample.k - self.k0) if reference else self.h(e.sample.k - self.k0)[:2]
+                hpj, hvj = self.tracked(e.sample.k - self.k0)  # at the sender's own sample
                 m = self.sigma[e.j - 1]  # the neighbour's slot
                 eps_n.append(np.array([e.sample.p[:d] - hpj[m], e.sample.v[:d] - hvj[m]]))
                 a.append(e.a)

@@ -589,15 +589,16 @@ def _simulate_realistic(sc: Scenario, steps: int, *, params: MultirotorParams | 
     use_ref = control == "reference"
 
     def chunk(c0):
+        """h at samples c0.., and what the published errors are taken against: h_p, h_v, or in reference
+        mode where each vehicle is meant to be (R4)."""
         ks = np.arange(c0, min(c0 + CHUNK, steps) + 2)
-        # (R4): in reference mode a neighbour's error is taken against where its vehicle is meant to be
-        ht = tracked_point(formation, ks, T, tr.shift) if use_ref else None
-        return sample(formation, ks, T, exact=sc.exact), ht
+        hs = sample(formation, ks, T, exact=sc.exact)
+        return hs, (tracked_point(formation, ks, T, tr.shift) if use_ref else (hs.hp, hs.hv))
 
     hs, ht = chunk(0)
     c0 = 0
     meas_p, meas_v = vehicle.measure(rng)
-    eps = np.stack([meas_p - (ht[0][0] if use_ref else hs.hp[0]), meas_v - (ht[1][0] if use_ref else hs.hv[0])], axis=1)
+    eps = np.stack([meas_p - ht[0][0], meas_v - ht[1][0]], axis=1)
     hist = ErrorHistory(eps, sc.tau_max)
     if use_ref:
         r_p, r_v = meas_p.copy(), meas_v.copy()
@@ -636,10 +637,7 @@ def _simulate_realistic(sc: Scenario, steps: int, *, params: MultirotorParams | 
         vehicle.step(v_sp, u_ff)
         p, v = vehicle.p.copy(), vehicle.v.copy()
         meas_p, meas_v = vehicle.measure(rng)
-        if use_ref:
-            hist.push(np.stack([meas_p - ht[0][j + 1], meas_v - ht[1][j + 1]], axis=1))
-        else:
-            hist.push(np.stack([meas_p - hs.hp[j + 1], meas_v - hs.hv[j + 1]], axis=1))
+        hist.push(np.stack([meas_p - ht[0][j + 1], meas_v - ht[1][j + 1]], axis=1))
     j = steps - c0
     Df[steps], Df_rel[steps] = _errors(np.stack([p - hs.hp[j], v - hs.hv[j]], axis=1))
     if record:

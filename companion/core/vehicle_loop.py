@@ -103,16 +103,16 @@ def snapshot_offsets(axis: AxisModel) -> tuple[int, ...]:
 
 @dataclass(frozen=True)
 class Forcing:
-    """The formation's part of one step, per agent and column (N, B): h_p(k), h_v(k), h_a(k), the jerk
-    (h_a(k) - h_a(k-1)) / T and, in reference mode, the tracked point (formation.tracked_point) that
-    the published errors are taken against (R4); None: h_p, h_v."""
+    """The formation's part of one step, per agent and column (N, B): h_p(k), h_v(k), h_a(k), the jerk at
+    the middle of the hold (reference.formation_jerk), and tp, tv: what the published errors are taken
+    against, the tracked point (formation.tracked_point, (R4)) in reference mode and h_p, h_v in direct."""
 
     hp: np.ndarray
     hv: np.ndarray
     ha: np.ndarray
     jerk: np.ndarray
-    tp: np.ndarray | None = None
-    tv: np.ndarray | None = None
+    tp: np.ndarray
+    tv: np.ndarray
 
 
 class VehicleLoop:
@@ -199,8 +199,8 @@ class VehicleLoop:
         y = self.measure(Z)
         eps = y.copy()
         if f is not None:
-            eps[:, 0] -= f.hp if f.tp is None else f.tp
-            eps[:, 1] -= f.hv if f.tv is None else f.tv
+            eps[:, 0] -= f.tp
+            eps[:, 1] -= f.tv
         if self.mode == "reference":
             own = R[:, :2].copy()
             if f is not None:
@@ -483,7 +483,7 @@ def predict(loops, schedule: Schedule, tau: np.ndarray, tau_max: int, gains: lis
         groups.setdefault(id(lp), (lp, []))[1].append(a)
     hs = sample(formation, np.arange(steps + 2), T, exact=exact)
     tracked = {key: tracked_point(formation, np.arange(steps + 2), T, lp.tracking.shift)
-               for key, (lp, _) in groups.items() if lp.mode == "reference"}
+               if lp.mode == "reference" else (hs.hp, hs.hv) for key, (lp, _) in groups.items()}
     cps = [Coupling.of(g.A, tau, tau_max) for g in schedule.graphs]
     gi = schedule.graph_index(np.arange(steps))
     gain_cols = {}
@@ -492,7 +492,7 @@ def predict(loops, schedule: Schedule, tau: np.ndarray, tau_max: int, gains: lis
         m = len(axes)
         gain_cols[key] = tuple(np.repeat(np.array([getattr(g, name) for g in gl], dtype=float), m)
                                for name in ("k11", "k12", "k21", "k22"))
-        tp, tv = tracked[key] if key in tracked else (hs.hp, hs.hv)
+        tp, tv = tracked[key]
         state[key] = lp.initial_state(_cols(p0, axes, C), _cols(v0, axes, C), _cols(tp[0], axes, C),
                                       _cols(tv[0], axes, C))
     Df = np.empty((steps + 1, C))
@@ -517,10 +517,9 @@ def predict(loops, schedule: Schedule, tau: np.ndarray, tau_max: int, gains: lis
             score(i)
             for key, (lp, axes) in groups.items():
                 jerk = formation_jerk(hs.ha[max(i - 1, 0)], hs.ha[i], hs.ha[i + 1], T, lp.tracking.shift)
-                tp, tv = (_cols(tracked[key][0][i], axes, C), _cols(tracked[key][1][i], axes, C)) \
-                    if key in tracked else (None, None)
+                tp, tv = tracked[key]
                 f = Forcing(_cols(hs.hp[i], axes, C), _cols(hs.hv[i], axes, C), _cols(hs.ha[i], axes, C),
-                            _cols(jerk, axes, C), tp, tv)
+                            _cols(jerk, axes, C), _cols(tp[i], axes, C), _cols(tv[i], axes, C))
                 state[key] = lp.step(state[key], cps[gi[i]], gain_cols[key], f)
         score(steps)
     return Prediction(np.arange(steps + 1) * T, Df, Df_rel, peak_a, peak_v)
