@@ -124,7 +124,8 @@ def test_missing_logs_are_rate_limited_per_body(caplog):
     cfg = config({"source": "motioncapture", "type": "mock", "missing_after": 0.1})
     with caplog.at_level(logging.INFO, logger="companion.mocap.bridge"):
         bridge, _, _ = run_bridge(cfg, script, 5.0, frames=140)
-    missing = [r for r in caplog.records if "missing" in r.getMessage()]
+    # agent 2's only: a host stall longer than missing_after (wall time) rightly logs agent 1 as well
+    missing = [r for r in caplog.records if "missing" in r.getMessage() and r.getMessage().startswith("agent 2 ")]
     assert len(missing) == 1
     assert bridge.report()["bodies"][1]["missing_episodes"] >= 3
 
