@@ -65,6 +65,9 @@ from .bridge import Body, BridgeError, Sink, Source, check_unique  # noqa: E402
 log = logging.getLogger("companion.mocap.px4_sitl")
 
 HIL_STATE_QUATERNION = mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION  # 115
+#: the messages the source reads (HEARTBEAT finds an instance's address, COMMAND_ACK answers the stream request);
+#: PX4's GCS link sends some 40 more kinds, and pymavlink's pure-Python decoding of them was a quarter of the bridge
+WANTED = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, HIL_STATE_QUATERNION, mavlink.MAVLINK_MSG_ID_COMMAND_ACK})
 REQUEST_EVERY = 1.0  # s between SET_MESSAGE_INTERVAL requests to an instance that does not stream
 STREAM_STALE = 1.0  # s without HIL_STATE_QUATERNION: the stream stopped; ask again
 GCS_SYSID, GCS_COMPID = 255, mavlink.MAV_COMP_ID_MISSIONPLANNER  # who the bridge is on the link
@@ -132,6 +135,35 @@ class TruthSmoother:
         self.resets += self.t is not None
         self.t, self.p, self.v = t, np.array(p_meas, dtype=float), v
         return self.p.copy()
+
+
+def wanted_frames(data: bytes, wanted=WANTED) -> bytes:
+    """The MAVLink frames of ``data`` (one datagram: PX4 packs several frames in each) whose message id is in
+    ``wanted``, for pymavlink to decode; the others are skipped on their headers alone. MAVLink v2: magic 0xFD,
+    payload length, incompat flags (bit 0: 13 signature bytes follow), ..., 24-bit message id at bytes 7-9,
+    then the payload and a 2-byte checksum; v1: magic 0xFE, 8-bit id at byte 5. A byte that starts no frame
+    is skipped (pymavlink's robust parsing does the same); a frame cut off by the datagram's end is dropped."""
+    out = []
+    i, n = 0, len(data)
+    while i < n:
+        magic = data[i]
+        if magic == 0xFD and i + 10 <= n:
+            size = 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+            msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+        elif magic == 0xFE and i + 6 <= n:
+            size, msgid = 8 + data[i + 1], data[i + 5]
+        else:
+            nxt = [j for j in (data.find(b"\xfd", i + 1), data.find(b"\xfe", i + 1)) if j >= 0]
+            if not nxt:
+                break
+            i = min(nxt)
+            continue
+        if i + size > n:
+            break
+        if msgid in wanted:
+            out.append(data[i:i + size])
+        i += size
+    return b"".join(out)
 
 
 def parse_udpin(url: str) -> tuple[str, int]:
@@ -277,6 +309,9 @@ class Px4SitlSource(Source):
             if parser is None:
                 parser = self._parsers[addr] = mavlink.MAVLink(None)
                 parser.robust_parsing = True
+            data = wanted_frames(data)
+            if not data:
+                continue
             try:
                 msgs = parser.parse_buffer(data) or []
             except Exception as exc:  # noqa: BLE001 - a bad datagram must not end the source

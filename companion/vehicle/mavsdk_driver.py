@@ -31,7 +31,10 @@ and the MAVSDK/PX4 sources and checked against a MAVLink stand-in:
   the link timer truthful while the event loop stalls: a stalled loop must
   not look like a lost link once it resumes. Flight mode, armed and health
   come with every HEARTBEAT (PX4 sends it at 1 Hz and refuses to change that
-  rate), position/velocity with LOCAL_POSITION_NED.
+  rate), position/velocity with LOCAL_POSITION_NED. GLOBAL_POSITION_INT (only
+  "EKF2 has a global position" is read from it) is asked for at
+  GLOBAL_POSITION_HZ instead of PX4's 50 Hz; the attitude is not subscribed
+  (nothing used it): fewer Python callbacks competing with the tick.
 * Mocap: ``Mocap.set_odometry`` with ``frame_id`` LOCAL_FRD (MAV_FRAME 20;
   MAVSDK fills child_frame_id BODY_FRD). PX4 1.16's handle_message_odometry
   accepts pose frames LOCAL_NED/ENU/FRD/FLU; MAVSDK's other choice,
@@ -83,6 +86,7 @@ BATTERY_MIN = 0.3  # preflight: remaining fraction
 COMMAND_TIMEOUT = 10.0  # s: bound on one MAVSDK command (MAVSDK retries and times out itself first)
 PARAM_TIMEOUT = 5.0  # s: bound on one parameter read/write
 PREFLIGHT_WAIT = 5.0  # s: preflight waits this long for the first health and battery telemetry
+GLOBAL_POSITION_HZ = 2.0  # GLOBAL_POSITION_INT asked for (PX4 default 50 Hz); fresh within 1 s: see _origin_monitor
 ORIGIN_RETRY = 3.0  # s between SET_GPS_GLOBAL_ORIGIN attempts while EKF2 shows no global position
 ORIGIN_ATTEMPTS = 5
 LATENCY_REPORT_AFTER = 200  # forwarded poses before the mocap latency vs EKF2_EV_DELAY is reported
@@ -252,7 +256,6 @@ class MavsdkVehicle(Vehicle):
         self._last_global_rx = -math.inf  # GLOBAL_POSITION_INT (MAVSDK's health flag for it follows the GPS bit)
         self._position = np.full(3, np.nan)
         self._velocity = np.full(3, np.nan)
-        self._q_ned = np.full(4, np.nan)
         self._mode = AutopilotMode.UNKNOWN
         self._flight_mode_name = "UNKNOWN"
         self._armed = False
@@ -332,12 +335,24 @@ class MavsdkVehicle(Vehicle):
             await self._restore_parameters()
             await self._teardown()
             raise
+        await self._set_global_position_rate()
         self._tasks = [asyncio.create_task(self._stream_loop(), name=f"mavsdk-stream-{self.agent_id}"),
                        asyncio.create_task(self._link_monitor(), name=f"mavsdk-link-{self.agent_id}")]
         if self.cfg.ekf_origin.mode == "auto" and self.cfg.mocap_forward != "none":
             self._tasks.append(asyncio.create_task(self._origin_monitor(), name=f"mavsdk-origin-{self.agent_id}"))
         log.info("agent %d: autopilot (system %d) on %s", self.agent_id, await system.get_system_id(),
                  self.connection)
+
+    async def _set_global_position_rate(self) -> None:
+        """GLOBAL_POSITION_INT at GLOBAL_POSITION_HZ: PX4's companion link sends it at 50 Hz, and each one
+        is a Python callback here, though it only tells the origin monitor that EKF2 has a global
+        position. Not fatal: at worst the daemon takes PX4's rate."""
+        try:
+            await asyncio.wait_for(asyncio.get_running_loop().run_in_executor(
+                None, self._telemetry.set_rate_position, GLOBAL_POSITION_HZ), COMMAND_TIMEOUT)
+        except Exception as exc:  # noqa: BLE001 - a refused or unanswered rate request is only a cost
+            log.info("agent %d: GLOBAL_POSITION_INT rate not set (%s); it stays at the autopilot's", self.agent_id,
+                     exc)
 
     def _subscribe(self) -> None:
         tel = self._telemetry
@@ -354,10 +369,6 @@ class MavsdkVehicle(Vehicle):
             with self._lock:
                 self._position, self._velocity = p, v
                 rx(True)
-
-        def on_q(q, _ud) -> None:
-            with self._lock:
-                self._q_ned = np.array([q.w, q.x, q.y, q.z], dtype=float)
 
         def on_mode(fm, _ud) -> None:  # once per HEARTBEAT
             with self._lock:
@@ -393,7 +404,6 @@ class MavsdkVehicle(Vehicle):
                 self._mavsdk_connected = bool(connected)
 
         tel.subscribe_position_velocity_ned(on_pv)
-        tel.subscribe_attitude_quaternion(on_q)
         tel.subscribe_flight_mode(on_mode)
         tel.subscribe_armed(on_armed)
         tel.subscribe_in_air(on_in_air)
@@ -477,12 +487,6 @@ class MavsdkVehicle(Vehicle):
 
     def _position_fresh(self) -> bool:
         return time.monotonic() - self._last_pos_rx <= LOCAL_POSITION_FRESH and bool(np.all(np.isfinite(self._position)))
-
-    def attitude_enu(self) -> np.ndarray:
-        """The latest attitude as a body(FLU)->ENU quaternion (w, x, y, z); NaN before any."""
-        with self._lock:
-            q = self._q_ned.copy()
-        return ned_quaternion_to_enu(q) if np.all(np.isfinite(q)) else np.full(4, np.nan)
 
     @property
     def flight_mode_name(self) -> str:

@@ -28,6 +28,7 @@ from companion.mocap.px4_sitl import (  # noqa: E402
     geodetic_to_enu,
     hil_state_to_enu,
     hil_velocity_enu,
+    wanted_frames,
 )
 from sim_harness.px4_standin import PX4StandIn  # noqa: E402
 
@@ -163,6 +164,53 @@ def test_the_source_smooths_stock_px4_truth_whose_time_usec_is_zero():
     raw = np.sqrt(np.mean(np.sum((meas - p)[settled] ** 2, axis=1)))
     smooth = np.sqrt(np.mean(np.sum((out - p)[settled] ** 2, axis=1)))
     assert smooth < raw / 3  # with time_usec taken as given (0: no time passes) it was the raw steps
+
+
+# ------------------------------------------------------------------ the frame filter
+
+
+def _frames(v1=False, sign=False):
+    """A PX4-like datagram: pymavlink's encodings of ATTITUDE, HIL_STATE_QUATERNION, SYS_STATUS, COMMAND_ACK."""
+    if v1:
+        from pymavlink.dialects.v10 import common as dialect
+    else:
+        dialect = mavlink
+    mav = dialect.MAVLink(None, srcSystem=2, srcComponent=1)
+    if sign:
+        mav.signing.secret_key, mav.signing.sign_outgoing, mav.signing.link_id = bytes(range(32)), True, 1
+    msgs = [mav.attitude_encode(1, 0.1, 0.2, 0.3, 0, 0, 0),
+            dialect.MAVLink_hil_state_quaternion_message(0, [1.0, 0, 0, 0], *[0] * 14),
+            mav.sys_status_encode(*[0] * 13), mav.command_ack_encode(511, 0)]
+    return [m.pack(mav) for m in msgs]
+
+
+def _decoded(data: bytes) -> list[str]:
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    return [m.get_type() for m in parser.parse_buffer(data) or []]
+
+
+def test_the_frame_filter_keeps_only_the_wanted_messages_of_a_datagram():
+    f = _frames()
+    assert wanted_frames(b"".join(f)) == f[1] + f[3]
+    assert _decoded(wanted_frames(b"".join(f))) == ["HIL_STATE_QUATERNION", "COMMAND_ACK"]
+
+
+def test_the_frame_filter_steps_over_signed_frames():
+    f = _frames(sign=True)
+    assert len(f[0]) == 12 + f[0][1] + 13  # header, payload, checksum and the signature
+    assert wanted_frames(b"".join(f)) == f[1] + f[3]
+
+
+def test_the_frame_filter_reads_mavlink_1_frames():
+    f = _frames(v1=True)
+    assert f[0][0] == 0xFE
+    assert wanted_frames(b"".join(f)) == f[1] + f[3]
+
+
+def test_the_frame_filter_skips_garbage_and_drops_a_cut_off_frame():
+    f = _frames()
+    assert wanted_frames(b"\x00\x01junk" + f[1] + b"\x07" + f[3] + f[1][:-3]) == f[1] + f[3]
 
 
 def test_the_smoother_starts_again_on_a_jump_a_gap_or_time_going_back():

@@ -18,6 +18,7 @@ from companion.frames import quat_to_matrix
 from companion.mocap.base import Pose
 from companion.vehicle.base import AutopilotMode, VehicleError
 from companion.vehicle.mavsdk_driver import (
+    GLOBAL_POSITION_HZ,
     MavsdkVehicle,
     autopilot_mode,
     check_parameter,
@@ -234,6 +235,9 @@ FAST_LANDING = {"LNDMC_TRIG_TIME": 0.3, "COM_DISARM_LAND": 0.5}
 MOCAP_READY = {"EKF2_EV_CTRL": 15, "EKF2_HGT_REF": 3}
 MAV_CMD_DO_SET_MODE = 176
 MAV_RESULT_DENIED = 2
+MAV_RESULT_ACCEPTED = 0
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAVLINK_MSG_ID_GLOBAL_POSITION_INT = 33
 TM_VEL_ACC = 0x0800  # set_position_velocity_acceleration_ned: only yaw rate ignored (position NaN)
 TM_VEL = 0x09C7  # set_velocity_ned: x, y, z, ax, ay, az and yaw rate ignored
 
@@ -295,6 +299,25 @@ def test_connect_timeout_names_the_connection():
 
 
 @needs_standin
+def test_connect_asks_for_global_position_at_the_drivers_low_rate():
+    async def go():
+        inst = free_instance()
+        with standin(inst) as px4:
+            v = vehicle(inst)
+            try:
+                await connected(v, px4)
+                asks = [c for c in px4.commands if c.command == MAV_CMD_SET_MESSAGE_INTERVAL
+                        and int(c.params[0]) == MAVLINK_MSG_ID_GLOBAL_POSITION_INT]
+                assert asks and asks[-1].result == MAV_RESULT_ACCEPTED
+                assert asks[-1].params[1] == pytest.approx(1e6 / GLOBAL_POSITION_HZ)  # us, not PX4's 50 Hz
+                assert px4._intervals[MAVLINK_MSG_ID_GLOBAL_POSITION_INT] == pytest.approx(1.0 / GLOBAL_POSITION_HZ)
+            finally:
+                await v.close()
+
+    asyncio.run(go())
+
+
+@needs_standin
 def test_connect_telemetry_preflight_and_no_parameter_written():
     async def go():
         inst = free_instance()
@@ -311,8 +334,6 @@ def test_connect_telemetry_preflight_and_no_parameter_written():
                 assert not s.armed and not s.in_air and s.health_ok
                 assert s.battery == pytest.approx(1.0, abs=0.02)
                 assert t_before <= s.time <= time.time()  # stamped on the swarm clock (not time.monotonic)
-                q = v.attitude_enu()
-                assert same_rotation(q, [S, 0, 0, S], tol=1e-4)  # PX4 yaw 0 (north) = ENU yaw 90
                 report = {name: (ok, detail) for name, ok, detail in await v.preflight()}
                 assert list(report) == ["local position", "battery", "armable", "EKF2_EV_CTRL", "EKF2_HGT_REF",
                                         "EKF2_EV_DELAY", "COM_OF_LOSS_T", "COM_OBL_RC_ACT", "COM_RC_IN_MODE"]
