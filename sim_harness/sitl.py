@@ -294,7 +294,8 @@ class SitlSwarm(Swarm):
         blog = open(self.out / "bridge.log", "w")
         self._logs.append(blog)
         self.bridge = subprocess.Popen([self.python, "-m", "companion.cli", "mocap-bridge", "--config",
-                                        str(self.config_path)], stdout=blog, stderr=subprocess.STDOUT, env=self.env)
+                                        str(self.config_path)], stdout=blog, stderr=subprocess.STDOUT, env=self.env,
+                                       preexec_fn=self.infra_preexec())
 
     async def start_command(self, epoch: float) -> dict:
         """START as ``companion ctl start`` sends it: the way in planned from where the agents hover

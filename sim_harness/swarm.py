@@ -188,6 +188,14 @@ class Swarm:
         self.rt_priority = rt_priority
         self._logs = []
 
+    def infra_preexec(self):
+        """preexec_fn for the processes that stand in for other machines (the routers, SITL's mocap bridge):
+        with ``rt_priority``, SCHED_FIFO at the daemons' priority, so that neither starves nor preempts the
+        other. On a real swarm they run on the ground and the daemons cannot starve them; here, at SCHED_OTHER
+        beside FIFO daemons and PX4's FIFO threads, the bridge lost 2-27 % of the SITL truth on a busy 2-core
+        machine (README, SITL)."""
+        return None if self.rt_priority is None else functools.partial(_enter_fifo, self.rt_priority)
+
     def connect(self) -> list[str]:
         """Every router's endpoint (the first is the one a single-router harness has)."""
         return [f"{'tls' if self.tls else 'tcp'}/127.0.0.1:{port}" for port in self.ports]
@@ -213,7 +221,8 @@ class Swarm:
         """Router ``i`` (its log: router.log for the first, router<i + 1>.log for the others)."""
         log = open(self.out / ("router.log" if i == 0 else f"router{i + 1}.log"), "w")
         self._logs.append(log)
-        p = subprocess.Popen(self.router_args(i), stdout=log, stderr=subprocess.STDOUT, env=self.env)
+        p = subprocess.Popen(self.router_args(i), stdout=log, stderr=subprocess.STDOUT, env=self.env,
+                             preexec_fn=self.infra_preexec())
         self.routers.append(p)
         if i == 0:
             self.router = p

@@ -139,6 +139,33 @@ def test_the_daemons_run_at_the_real_time_priority_asked_for(tmp_path):
     assert (tmp_path / "out" / "agent1.log").read_text().split() == [str(os.SCHED_FIFO), "10"]
 
 
+def test_the_router_runs_at_the_daemons_real_time_priority(tmp_path):
+    """It stands in for the ground's zenohd, which the drones' daemons cannot starve (nor SITL's bridge)."""
+    import os
+    import stat
+
+    from sim_harness.swarm import check_realtime
+
+    try:
+        check_realtime(10)
+    except ValueError as exc:
+        pytest.skip(str(exc))
+    stand_in = tmp_path / "router.py"  # listens where the router would, reports its own scheduling, and exits
+    stand_in.write_text("import os, socket, sys, time\n"
+                        "port = int(sys.argv[sys.argv.index('--listen') + 1].rsplit(':', 1)[1])\n"
+                        "print(os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, flush=True)\n"
+                        "s = socket.create_server(('127.0.0.1', port)); time.sleep(2)\n")
+    fake = tmp_path / "python"
+    fake.write_text(f"#!/bin/sh\nexec python3 {stand_in} \"$@\"\n")
+    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
+    swarm = Swarm(make_config(), tmp_path / "out", python=str(fake), rt_priority=10, tls=False)
+    try:
+        swarm.start_router().wait(30)
+    finally:
+        swarm.close()
+    assert (tmp_path / "out" / "router.log").read_text().split() == [str(os.SCHED_FIFO), "10"]
+
+
 def test_the_harness_picks_listener_ports_below_the_ephemeral_range():
     from sim_harness.swarm import LISTEN_PORTS, _ephemeral_low, free_port
 
