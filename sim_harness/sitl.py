@@ -312,9 +312,15 @@ class SitlSwarm(Swarm):
         return {"slots": slots, "entry": plan.describe(), "entry_clearance_m": float(plan.clearance.distance)}
 
     def check_alive(self) -> None:
+        """SitlError naming each PX4 instance or the bridge that has exited, with the bridge's last log line
+        (its error: a port already taken, no origin, ...), at once rather than after a wait's timeout."""
         dead = [f"px4 instance {p.index}" for p in self.px4 if not p.alive()]
         if self.bridge is not None and self.bridge.poll() is not None:
-            dead.append(f"mocap bridge (exit {self.bridge.returncode})")
+            try:
+                last = (self.out / "bridge.log").read_text(errors="replace").strip().splitlines()[-1:]
+            except OSError:
+                last = []
+            dead.append(f"mocap bridge (exit {self.bridge.returncode}{': ' + last[0] if last else ''})")
         if dead:
             raise SitlError(f"died during the run: {', '.join(dead)} (logs in {self.out})")
 

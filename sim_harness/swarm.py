@@ -280,11 +280,16 @@ class Swarm:
         end = time.time() + timeout
         view = None
         while time.time() < end:
+            self.check_alive()
             view = await watch(self.load(), poll, connect=self.connect())
             if predicate(view):
                 return view
         seen = {} if view is None else {j: wire.FlightMode(s.mode).name for j, (s, _) in view.states.items()}
         raise TimeoutError(f"timed out after {timeout:.0f} s; agents seen: {seen}")
+
+    def check_alive(self) -> None:
+        """Raise if a process the run cannot go on without has died (checked on every wait_for poll). Here,
+        none: the fault tests end daemons and routers on purpose; SitlSwarm checks PX4 and the bridge."""
 
     def signal_all(self, sig=signal.SIGTERM) -> None:
         for p in self.agents.values():

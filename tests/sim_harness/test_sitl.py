@@ -65,6 +65,28 @@ def test_the_ekf_origin_is_at_altitude_zero_and_the_bridge_keeps_sihs_home(tmp_p
     assert data["mocap"]["bridge"]["origin"][2] == home[2]
 
 
+def test_a_bridge_that_exits_ends_the_wait_at_once_with_its_error(tmp_path):
+    # a second run beside a first: its bridge cannot bind 14550 and exits; the harness had waited 90 s for
+    # the agents and then said only "timed out"
+    import asyncio
+    import subprocess
+    import sys
+
+    cfg = load_config(SITL_EXAMPLE)
+    swarm = sitl.SitlSwarm(cfg, tmp_path / "out", tmp_path, (47.397742, 8.545594, 489.4),
+                           sitl.spawn_points(cfg), tls=False)
+    error = "companion: error: mocap-bridge: cannot listen on udpin:0.0.0.0:14550: Address already in use"
+    with open(tmp_path / "out" / "bridge.log", "w") as log:
+        swarm.bridge = subprocess.Popen([sys.executable, "-c", f"print({error!r}); raise SystemExit(1)"],
+                                        stdout=log)
+    swarm.bridge.wait(30)
+    try:  # SitlError, not the TimeoutError that the whole wait would end in
+        with pytest.raises(sitl.SitlError, match=r"mocap bridge \(exit 1: .*Address already in use\)"):
+            asyncio.run(swarm.wait_for(lambda view: False, 60.0))
+    finally:
+        swarm.close()
+
+
 def test_hover_wander_is_the_rms_distance_from_the_mean():
     t = np.linspace(0, 10, 1001)
     p = np.zeros((t.size, 3))
