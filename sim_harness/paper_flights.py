@@ -98,21 +98,32 @@ def flight_numbers(records: Sequence[Record], cfg: SwarmConfig, last: float = LA
 
 
 def fly(cfg: SwarmConfig, out: Path, duration: float, *, figures: bool = False) -> dict:
-    """One flight in the swarm harness and its numbers (``ok``: no failsafe, every daemon exited 0)."""
+    """One flight in the swarm harness and its numbers (``ok``: no failsafe, every daemon exited 0). A mission
+    that times out (a daemon failed safe, so the swarm never reached the next mode) is a failed flight with
+    whatever numbers its records hold, so that the table is still written."""
     from . import swarm
 
-    info = swarm.run(cfg, out, duration, figures=figures)
+    error = None
+    try:
+        info = swarm.run(cfg, out, duration, figures=figures)
+    except TimeoutError as exc:  # a daemon failed safe and the swarm never reached the mission's next mode
+        error = f"the mission timed out: {exc}"
+        facts = {a.id: swarm.daemon_log_facts(out / f"agent{a.id}.log") for a in cfg.agents}
+        info = {"exit_codes": {}, "failsafes": swarm.failsafes_of({j: f["transitions"] for j, f in facts.items()},
+                                                                  times={j: f["times"] for j, f in facts.items()})}
     res = {"config": cfg.swarm, "control": cfg.control.mode, "plant": cfg.vehicle.plant,
            "omega": getattr(cfg.formation, "omega", None), "inject": cfg.delays.inject,
            "exit_codes": {str(j): c for j, c in info["exit_codes"].items()},
            "failsafes": {str(j): f for j, f in info["failsafes"].items()}}
-    res["ok"] = all(c == 0 for c in info["exit_codes"].values()) and not info["failsafes"]
+    res["ok"] = error is None and all(c == 0 for c in info["exit_codes"].values()) and not info["failsafes"]
+    if error is not None:
+        res["error"] = error
     records = [read_record(p) for p in sorted((out / "records").glob("*.mcap"))]
     try:
         res.update(flight_numbers(records, cfg))
     except ValueError as exc:
         res["ok"] = False
-        res["error"] = str(exc)
+        res["error"] = str(exc) if error is None else f"{error}; {exc}"
     return res
 
 
@@ -153,6 +164,7 @@ def report(results: dict, duration: float) -> str:
     for name, r in results.items():
         bad = [f"{name}: agent {j} failsafe: {f[0]}" for j, f in r.get("failsafes", {}).items()]
         bad += [f"{name}: agent {j} exited {c}" for j, c in r.get("exit_codes", {}).items() if c != 0]
+        bad += [f"{name}: {r['error']}"] if r.get("error") and "Df_mean" in r else []  # else the table says it
         out += [f"- {b}" for b in bad]
     out.append("")
     out.append(f"PASS: {' and '.join(results)} flew without a failsafe" if ok
