@@ -281,6 +281,19 @@ async def connected(v: MavsdkVehicle, px4, mode: AutopilotMode = AutopilotMode.H
                 3.0, "telemetry after connect")
 
 
+@contextlib.asynccontextmanager
+async def connected_standin():
+    """A fresh stand-in and the driver connected to it (closed after)."""
+    inst = free_instance()
+    with standin(inst) as px4:
+        v = vehicle(inst)
+        try:
+            await connected(v, px4)
+            yield v, px4
+        finally:
+            await v.close()
+
+
 async def airborne(v: MavsdkVehicle, px4) -> None:
     await v.arm()
     await v.takeoff(1.2)
@@ -301,20 +314,14 @@ def test_connect_timeout_names_the_connection():
 @needs_standin
 def test_connect_asks_for_global_position_at_the_drivers_low_rate():
     async def go():
-        inst = free_instance()
-        with standin(inst) as px4:
-            v = vehicle(inst)
-            try:
-                await connected(v, px4)
-                asks = [c for c in px4.commands if c.command == MAV_CMD_SET_MESSAGE_INTERVAL
-                        and int(c.params[0]) == MAVLINK_MSG_ID_GLOBAL_POSITION_INT]
-                assert asks and asks[-1].result == MAV_RESULT_ACCEPTED
-                assert asks[-1].params[1] == pytest.approx(1e6 / GLOBAL_POSITION_HZ)  # us, not PX4's 50 Hz
-                assert px4._intervals[MAVLINK_MSG_ID_GLOBAL_POSITION_INT] == pytest.approx(1.0 / GLOBAL_POSITION_HZ)
-            finally:
-                await v.close()
+        async with connected_standin() as (v, px4):
+            asks = [c for c in px4.commands if c.command == MAV_CMD_SET_MESSAGE_INTERVAL
+                    and int(c.params[0]) == MAVLINK_MSG_ID_GLOBAL_POSITION_INT]
+            assert asks and asks[-1].result == MAV_RESULT_ACCEPTED
+            assert asks[-1].params[1] == pytest.approx(1e6 / GLOBAL_POSITION_HZ)  # us, not PX4's 50 Hz
+            assert px4._intervals[MAVLINK_MSG_ID_GLOBAL_POSITION_INT] == pytest.approx(1.0 / GLOBAL_POSITION_HZ)
 
-    asyncio.run(go())
+    run(go())
 
 
 @needs_standin
@@ -470,35 +477,29 @@ def test_flight_setpoints_watchdog_pilot_takeover_land_and_parameters_restored()
 @needs_standin
 def test_link_loss_and_recovery():
     async def go():
-        inst = free_instance()
-        with standin(inst) as px4:
-            v = vehicle(inst)
-            try:
-                await connected(v, px4)
-                v.set_setpoint(np.zeros(3), np.zeros(3), 0.0)
-                assert v.streaming
-                px4.drop_link()
-                took = await until(lambda: not v.state().connected, 10.0, "link loss")
-                assert took >= 1.2, took  # not before LINK_TIMEOUT (1.5 s) without a message
-                assert "no HEARTBEAT or telemetry" in v.state().detail
-                await until(lambda: not v.streaming, 5.0, "streaming stopped on link loss")
-                with pytest.raises(VehicleError, match="no link"):
-                    await v.arm()
-                v.set_setpoint(np.ones(3), None, 0.0)  # lost on the way: nothing streams
-                await asyncio.sleep(0.3)
-                px4.restore_link()
-                t1 = time.monotonic()
-                await until(lambda: v.state().connected, 5.0, "link back")
-                await asyncio.sleep(0.5)
-                assert px4.setpoints_since(t1) == []  # no stale setpoint after the link returns
-                assert not v.streaming
-                v.set_setpoint(np.array([0.0, 0.0, 0.5]), None, 0.0)  # the caller resumes streaming
-                await until(lambda: len(px4.setpoints_since(t1)) >= 5, 5.0, "streaming again")
-                s = px4.setpoints_since(t1)[-1]
-                assert s.type_mask == TM_VEL and all(math.isnan(x) for x in s.acceleration)
-                np.testing.assert_allclose(s.velocity, [0.0, 0.0, -0.5], atol=1e-6)
-            finally:
-                await v.close()
+        async with connected_standin() as (v, px4):
+            v.set_setpoint(np.zeros(3), np.zeros(3), 0.0)
+            assert v.streaming
+            px4.drop_link()
+            took = await until(lambda: not v.state().connected, 10.0, "link loss")
+            assert took >= 1.2, took  # not before LINK_TIMEOUT (1.5 s) without a message
+            assert "no HEARTBEAT or telemetry" in v.state().detail
+            await until(lambda: not v.streaming, 5.0, "streaming stopped on link loss")
+            with pytest.raises(VehicleError, match="no link"):
+                await v.arm()
+            v.set_setpoint(np.ones(3), None, 0.0)  # lost on the way: nothing streams
+            await asyncio.sleep(0.3)
+            px4.restore_link()
+            t1 = time.monotonic()
+            await until(lambda: v.state().connected, 5.0, "link back")
+            await asyncio.sleep(0.5)
+            assert px4.setpoints_since(t1) == []  # no stale setpoint after the link returns
+            assert not v.streaming
+            v.set_setpoint(np.array([0.0, 0.0, 0.5]), None, 0.0)  # the caller resumes streaming
+            await until(lambda: len(px4.setpoints_since(t1)) >= 5, 5.0, "streaming again")
+            s = px4.setpoints_since(t1)[-1]
+            assert s.type_mask == TM_VEL and all(math.isnan(x) for x in s.acceleration)
+            np.testing.assert_allclose(s.velocity, [0.0, 0.0, -0.5], atol=1e-6)
 
     run(go())
 
@@ -568,18 +569,12 @@ def test_mocap_forwarding_odometry_and_vision_position():
 @needs_standin
 def test_kill_stops_the_motors():
     async def go():
-        inst = free_instance()
-        with standin(inst) as px4:
-            v = vehicle(inst)
-            try:
-                await connected(v, px4)
-                await v.arm()
-                await until(lambda: v.state().armed, 1.5, "armed")
-                await v.kill()
-                await until(lambda: not px4.armed, 1.0, "disarmed by kill")
-                await until(lambda: not v.state().armed, 1.5, "disarmed in state()")
-            finally:
-                await v.close()
+        async with connected_standin() as (v, px4):
+            await v.arm()
+            await until(lambda: v.state().armed, 1.5, "armed")
+            await v.kill()
+            await until(lambda: not px4.armed, 1.0, "disarmed by kill")
+            await until(lambda: not v.state().armed, 1.5, "disarmed in state()")
 
     run(go())
 
