@@ -63,7 +63,7 @@ vehicle:
 
 control:                 # protocol (5) on an internal reference the vehicle tracks (docs/control.md)
   mode: reference
-  kp: 1.0                # ki 0.3 with kp 1.5 wound up in the entry: separation failsafe in 2 of 2 SITL runs
+  kp: 1.5                # SITL w = 0.5: Df 0.151, 0.156 (kp 1.0: 0.160-0.187); w = 1 the same. ki 0.3 with kp 1.5 wound up in the entry
   ki: 0.0
   ff: 1.2
   jerk: 0.15
