@@ -108,9 +108,7 @@ def fly(cfg: SwarmConfig, out: Path, duration: float, *, figures: bool = False) 
         info = swarm.run(cfg, out, duration, figures=figures)
     except TimeoutError as exc:  # a daemon failed safe and the swarm never reached the mission's next mode
         error = f"the mission timed out: {exc}"
-        facts = {a.id: swarm.daemon_log_facts(out / f"agent{a.id}.log") for a in cfg.agents}
-        info = {"exit_codes": {}, "failsafes": swarm.failsafes_of({j: f["transitions"] for j, f in facts.items()},
-                                                                  times={j: f["times"] for j, f in facts.items()})}
+        info = {"exit_codes": {}, "failsafes": swarm.logged_failsafes(cfg, out)}
     res = {"config": cfg.swarm, "control": cfg.control.mode, "plant": cfg.vehicle.plant,
            "omega": getattr(cfg.formation, "omega", None), "inject": cfg.delays.inject,
            "exit_codes": {str(j): c for j, c in info["exit_codes"].items()},

@@ -360,9 +360,8 @@ async def sitl_mission(swarm: SitlSwarm, truth: Truth, duration: float, *, hover
     rec = asyncio.ensure_future(_record_truth(swarm, truth, stop))
     tl: dict = {"t_start": time.time()}
     try:
-        await swarm.wait_for(lambda v: len(v.states) == v.cfg.n, timeout)
+        await swarm.wait_for(lambda v: len(v.states) == v.cfg.n, timeout)  # (each wait checks PX4 and the bridge)
         tl["t_all_heard"] = time.time()
-        swarm.check_alive()
         await asyncio.sleep(6.0)  # EKF2 fuses vision, the daemons set the EKF origin
         await swarm.command(wire.Command.TAKEOFF, arg=swarm.cfg.vehicle.takeoff_altitude)
         tl["t_takeoff"] = time.time()

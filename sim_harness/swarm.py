@@ -445,6 +445,13 @@ def failsafes_of(transitions: dict, *, times: dict | None = None, land_at: float
     return {j: f for j, f in out.items() if f}
 
 
+def logged_failsafes(cfg: SwarmConfig, out: Path, land_at: float | None = None) -> dict:
+    """failsafes_of the transitions each daemon logged in ``out``/agent<id>.log."""
+    facts = {a.id: daemon_log_facts(out / f"agent{a.id}.log") for a in cfg.agents}
+    return failsafes_of({j: f["transitions"] for j, f in facts.items()},
+                        times={j: f["times"] for j, f in facts.items()}, land_at=land_at)
+
+
 def run(cfg: SwarmConfig, out: Path, duration: float, figures: bool = True, tls: bool = True,
         routers: int = 1) -> dict:
     swarm = Swarm(cfg, out, tls=tls, routers=routers)
@@ -456,9 +463,7 @@ def run(cfg: SwarmConfig, out: Path, duration: float, figures: bool = True, tls:
     finally:
         swarm.close()
     info["exit_codes"] = codes
-    facts = {a.id: daemon_log_facts(out / f"agent{a.id}.log") for a in cfg.agents}
-    info["failsafes"] = failsafes_of({j: f["transitions"] for j, f in facts.items()},
-                                     times={j: f["times"] for j, f in facts.items()}, land_at=info.get("land_at"))
+    info["failsafes"] = logged_failsafes(cfg, out, land_at=info.get("land_at"))
     if figures and swarm.records():
         from companion.plot import plot_records
 
