@@ -368,14 +368,20 @@ class VehicleConfig(Strict):
                                                "(e: hover point - mocap position); 0.95 is PX4's MPC_XY_P")
     hold_ki: NonNeg = Field(0.0, description="1/s^2: integral gain of the hover; it removes what the autopilot's "
                                              "velocity estimate gets wrong for seconds at a time (SITL: 0.3)")
+    velocity_bias_tau: NonNeg = Field(
+        0.1, description="s: low-pass of the velocity-bias correction (with mocap.velocity_source estimator, every "
+                         "velocity setpoint adds the low-passed autopilot velocity estimate minus the mocap's, "
+                         "at most 0.3 m/s); 0 turns it off, for an autopilot that fuses the mocap velocity")
     yaw_deg: Finite = 0.0
     connect_timeout: Positive = 30.0
     offboard_retries: Annotated[int, Field(ge=0, le=20)] = 3
-    mocap_forward: Literal["odometry", "vision_position", "none"] = Field(
+    mocap_forward: Literal["odometry", "vision_position", "vision_odometry", "none"] = Field(
         "vision_position",
         description="how mocap poses reach EKF2: vision_position (VISION_POSITION_ESTIMATE, NED: EKF2 aligns its "
-                    "heading and arms without GPS), odometry (ODOMETRY in MAVSDK's LOCAL_FRD frame: PX4 v1.16 does "
-                    "not align its heading from it, so it arms only with GPS) or none")
+                    "heading and arms without GPS), vision_odometry (ODOMETRY in LOCAL_NED with the mocap "
+                    "velocity as well, for EKF2_EV_CTRL with its velocity bit), odometry (ODOMETRY in MAVSDK's "
+                    "LOCAL_FRD frame: PX4 v1.16 does not align its heading from it, so it arms only with GPS) "
+                    "or none")
     mocap_forward_hz: Positive = Field(
         50.0, description="the most mocap poses a second forwarded to the autopilot (the daemon's own velocity "
                           "estimate still takes every pose): PX4 wants vision at 30-50 Hz, and each one costs "
@@ -493,6 +499,8 @@ class ControlConfig(Strict):
                                                       "SIH_KDV / SIH_MASS = 1.0; sim-harness fit)")
     anchor: Positive = Field(0.5, description="m and m/s: (R3) the most the reference may lead the vehicle")
     i_max: NonNeg = Field(0.3, description="m/s: the most the integral term may add")
+    kv: float = Field(0.0, ge=0, le=3, description="(R1) velocity gain: v_sp += kv (v_r(t + shift) - v) on the "
+                                                    "measured velocity")
 
     def tracking(self):
         from .core.reference import Tracking

@@ -34,7 +34,6 @@ log = logging.getLogger("companion")
 
 HEIGHT_P = 1.0  # height hold for axes = 2: v_z = HEIGHT_P (z_ref - z)
 HOLD_I_MAX = 0.3  # m/s: the most the hover's integral term (and its velocity-bias correction) may add
-HOLD_BIAS_TAU = 0.1  # s: low-pass of the autopilot's velocity-estimate bias the hover corrects
 H_BLOCK = 8  # samples of h(kappa) computed at once (controller.h)
 
 
@@ -197,7 +196,7 @@ class FormationController:
             jerk = formation_jerk(self.h(kappa - 1)[2][self.slot], ha[self.slot], self.h(kappa + 1)[2][self.slot],
                                   self.T, self.tracking.shift)
             v_sp[:d], a_sp[:d], self._ref_integral = tracking_setpoint(
-                r_p, r_v, u, jerk, p3[:d], self._ref_integral, self.T, self.tracking)
+                r_p, r_v, u, jerk, p3[:d], self._ref_integral, self.T, self.tracking, v3[:d])
             v_sp += self._velocity_bias(v3, v_vehicle)
             info["ref"] = {"p": r_p, "v": r_v, "anchored": bool(np.any(pulled))}
             self._ref = reference_step(r_p, r_v, u, self.T)
@@ -241,9 +240,10 @@ class FormationController:
         """The autopilot tracks v_sp against its own velocity estimate; what that gets wrong for seconds at a
         time (SITL: 0.1 m/s) the mocap velocity shows: command v_sp in the autopilot's belief, low-passed
         (only with velocities from our own mocap estimator; zero otherwise)."""
-        if (self.cfg.mocap.velocity_source == "estimator" and v3 is not None and v_vehicle is not None
+        tau = self.cfg.vehicle.velocity_bias_tau
+        if (tau > 0 and self.cfg.mocap.velocity_source == "estimator" and v3 is not None and v_vehicle is not None
                 and np.all(np.isfinite(v_vehicle)) and np.all(np.isfinite(v3))):
-            alpha = self.T / (HOLD_BIAS_TAU + self.T)
+            alpha = self.T / (tau + self.T)
             self._hold_bias = np.clip(self._hold_bias + alpha * ((v_vehicle - v3) - self._hold_bias),
                                       -HOLD_I_MAX, HOLD_I_MAX)
             return self._hold_bias

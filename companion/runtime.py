@@ -69,11 +69,12 @@ async def open_drivers(d) -> None:
     if d.mocap is None:
         forward = None if cfg.vehicle.mocap_forward == "none" else d.vehicle.forward_mocap
         gate = ForwardGate(cfg.vehicle.mocap_forward_hz)
+        with_velocity = cfg.vehicle.mocap_forward == "vision_odometry"
 
         def on_pose(pose) -> None:  # every pose, at the mocap rate, into the velocity fit (the tick sees the newest)
             d.estimator.update(pose.meas_time, pose.position)
             if forward is not None and gate.allow(pose.meas_time):
-                forward(pose)
+                forward(pose, d.estimator.velocity() if with_velocity else None)
 
         d.mocap = drivers.make_mocap(cfg, d.id, d.vehicle, d.transport, d.drops, d.now, on_pose)
     d.telemetry = Telemetry(d.transport, d.prefix, d.id, d.dim, clock=d.now, on_error=d.event)

@@ -627,7 +627,7 @@ def _simulate_realistic(sc: Scenario, steps: int, *, params: MultirotorParams | 
             U[k] = u
         if use_ref:
             jerk = formation_jerk(ha_prev, hs.ha[j], hs.ha[j + 1], T, tr.shift)
-            v_sp, u_ff, integral = tracking_setpoint(r_p, r_v, u, jerk, meas_p, integral, T, tr)
+            v_sp, u_ff, integral = tracking_setpoint(r_p, r_v, u, jerk, meas_p, integral, T, tr, meas_v)
             r_p, r_v = reference_step(r_p, r_v, u, T)
             ha_prev = hs.ha[j]
         else:

@@ -171,7 +171,10 @@ def derive_sitl_config(cfg: SwarmConfig, out: Path, port: int, origin, tls: bool
     over zenoh from the bridge's px4-sitl source in one ENU frame around ``origin``."""
     data = harness_transport(cfg.model_dump(mode="json", exclude_none=True), out, port, tls)
     data["vehicle"] = {**data.get("vehicle", {}), "driver": "mavsdk", "connection": "udpin://0.0.0.0:14540",
-                       "instance_ports": True, "mocap_forward": "vision_position"}
+                       "instance_ports": True}
+    # VISION_POSITION_ESTIMATE unless the config asks for the pose with its velocity
+    if data["vehicle"].get("mocap_forward") != "vision_odometry":
+        data["vehicle"]["mocap_forward"] = "vision_position"
     # the EKF origin at SIH's home, but at altitude 0 (EkfOrigin.altitude): with SIH's 489 m, a mocap outage
     # reset EKF2's local z by +489 m and PX4's Hold climbed to 5-7 m (README)
     data["vehicle"]["ekf_origin"] = {**data["vehicle"].get("ekf_origin", {}), "mode": "auto",

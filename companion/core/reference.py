@@ -82,6 +82,7 @@ class Tracking:
     drag: float = 0.0     # 1/s, drag feed-forward: the airframe's linear drag per unit mass
     anchor: float = 0.5   # m (and m/s), largest reference-vehicle gap (R3)
     i_max: float = 0.3    # m/s, the most the integral may add
+    kv: float = 0.0       # velocity error -> velocity setpoint (damping from the measured velocity)
 
     @classmethod
     def for_vehicle(cls, vel_d_acc: float, attitude_time_constant: float, drag: float = 0.0, **kw) -> "Tracking":
@@ -125,8 +126,12 @@ def formation_jerk(ha_prev: np.ndarray, ha: np.ndarray, ha_next: np.ndarray, T: 
 
 
 def tracking_setpoint(p_r: np.ndarray, v_r: np.ndarray, u: np.ndarray, j: np.ndarray, p: np.ndarray,
-                      integral: np.ndarray, T: float, tr: Tracking) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      integral: np.ndarray, T: float, tr: Tracking, v: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(R1), (R2): the velocity and acceleration setpoints that make the vehicle track r.
+
+    ``v`` is the measured velocity: with ``tr.kv`` > 0, (R1) adds kv (v_r(t_k + s) - v), the velocity
+    error at the instant the position error is taken, v_r(t_k + s) = v_r + (s - T/2) a_m.
 
     ``j`` is the formation's jerk at t_k + T/2 + shift (:func:`formation_jerk`).
     ``integral`` is the running sum of T (p_r - p), bounded so the integral
@@ -150,4 +155,6 @@ def tracking_setpoint(p_r: np.ndarray, v_r: np.ndarray, u: np.ndarray, j: np.nda
         lim = tr.i_max / tr.ki
         integral = np.clip(integral + T * err, -lim, lim)
     v_sp = v_r + (tr.lead + s) * a_m + tr.kp * err + tr.ki * integral
+    if tr.kv > 0 and v is not None:
+        v_sp = v_sp + tr.kv * (v_r + (s - 0.5 * T) * a_m - v)
     return v_sp, tr.ff * a_s + tr.jerk * j + tr.drag * (v_r + s * a_m + tr.jerk * a_s), integral

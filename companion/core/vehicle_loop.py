@@ -219,7 +219,8 @@ class VehicleLoop:
         if self.mode == "reference":
             # the law itself (core.reference), with its integral bound lifted: linear in every argument
             jerk = np.zeros_like(u) if f is None else f.jerk
-            v_sp, a_ff, integ = tracking_setpoint(R[:, 0], R[:, 1], u, jerk, y[:, 0], R[:, 2], T, self._linear_tr)
+            v_sp, a_ff, integ = tracking_setpoint(R[:, 0], R[:, 1], u, jerk, y[:, 0], R[:, 2], T, self._linear_tr,
+                                                  y[:, 1])
             if tr.ki <= 0:  # the simulator never updates the sum then: keep it at zero, not a free integrator
                 integ = np.zeros_like(u)
             Rn[:, 0], Rn[:, 1] = reference_step(R[:, 0], R[:, 1], u, T)

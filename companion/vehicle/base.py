@@ -121,9 +121,10 @@ class Vehicle(abc.ABC):
         Default: no checks (``[]``)."""
         return []
 
-    def forward_mocap(self, pose: Pose) -> bool:
-        """Send one mocap pose to the autopilot's estimator: non-blocking, any thread, never raises;
-        True if it was sent. Default: no estimator to feed, False."""
+    def forward_mocap(self, pose: Pose, velocity=None) -> bool:
+        """Send one mocap pose (and the daemon's mocap ``velocity`` estimate, ENU m/s, where the pose has
+        none) to the autopilot's estimator: non-blocking, any thread, never raises; True if it was
+        sent. Default: no estimator to feed, False."""
         return False
 
     @property

@@ -44,9 +44,11 @@ and the MAVSDK/PX4 sources and checked against a MAVLink stand-in:
   as vehicle_visual_odometry, the topic EKF2 fuses, but MOCAP odometry as
   vehicle_mocap_odometry, which EKF2 does not read -- so "mocap" must not be
   said here. ``set_vision_position_estimate`` sends NED
-  position + roll/pitch/yaw. Timestamps are UNIX microseconds of the swarm
-  clock; with ``enable_timesync`` MAVSDK turns them into autopilot time, and
-  PX4 falls back to the arrival time until its own timesync converges.
+  position + roll/pitch/yaw. Timestamps are the capture time on this
+  computer's monotonic clock, the clock MAVSDK reads ``time_usec`` in. MAVSDK's
+  timesync is not enabled, so PX4's never converges on this link and PX4
+  stamps each vision message with its arrival time (EKF2_EV_DELAY covers the
+  latency); with it, PX4 read our stamps as its own time ~50 s after boot.
 * Parameters through ``Param.get/set_param_int/float``; takeoff height through
   ``Action.set_takeoff_altitude``, which writes PX4's MIS_TAKEOFF_ALT -- the
   one parameter this driver writes without ``set_parameters`` naming it; it
@@ -325,10 +327,11 @@ class MavsdkVehicle(Vehicle):
         self._action = ActionAsync(system)
         self._param = ParamAsync(system)
         self._subscribe()
-        try:
-            await system.enable_timesync()
-        except Exception as exc:  # pragma: no cover - not fatal
-            log.warning("MAVSDK timesync not enabled: %s", exc)
+        # No MAVSDK timesync (system.enable_timesync()): with it MAVSDK answers PX4's TIMESYNC requests,
+        # PX4's timesync converges ~50 s later (500 answers at 10 Hz), and PX4 then takes each vision
+        # message's time_usec as MAVSDK's autopilot time. EKF2 got stamps decades ahead, stopped all vision
+        # fusion, and the local position went invalid 4 s later (SITL, all four instances). Without it PX4
+        # stamps every vision message with its arrival time, which EKF2_EV_DELAY compensates.
         try:
             await self._apply_parameters()
         except VehicleError:
@@ -944,12 +947,15 @@ class MavsdkVehicle(Vehicle):
             self._stop_stream("exit offboard to hold")
 
     # ------------------------------------------------------------ mocap
-    def forward_mocap(self, pose: Pose) -> bool:
-        """Send one mocap pose to PX4 (cfg.mocap_forward: ODOMETRY, VISION_POSITION_ESTIMATE or
-        nothing). Non-blocking, any thread, never raises; True if it was handed to MAVSDK."""
+    def forward_mocap(self, pose: Pose, velocity=None) -> bool:
+        """Send one mocap pose to PX4 (cfg.mocap_forward: ODOMETRY, VISION_POSITION_ESTIMATE, ODOMETRY
+        in LOCAL_NED with the mocap ``velocity`` (ENU m/s) or nothing). Non-blocking, any thread, never
+        raises; True if it was handed to MAVSDK."""
         mode = self.cfg.mocap_forward
         if mode == "none" or self._mocap is None:
             return False
+        if mode == "vision_odometry":
+            return self._forward_odometry_ned(pose, velocity)
         from mavsdk.plugins.mocap import (AngleBody, AngularVelocityBody, Covariance, MocapError, Odometry,
                                           PositionBody, Quaternion, SpeedBody, VisionPositionEstimate)
 
@@ -959,7 +965,7 @@ class MavsdkVehicle(Vehicle):
             self.mocap_errors += 1
             log.warning("agent %d: mocap pose not forwarded: %s", self.agent_id, exc)
             return False
-        t_us = int(round(pose.meas_time * 1e6)) if pose.meas_time > 0 else 0
+        t_us = self._monotonic_us(pose.meas_time)
         nan = math.nan
         try:
             if mode == "odometry":
@@ -981,6 +987,62 @@ class MavsdkVehicle(Vehicle):
                     time_usec=t_us, position_body=PositionBody(*map(float, p_ned)),
                     angle_body=AngleBody(roll, pitch, yaw), pose_covariance=Covariance([nan]), reset_counter=0))
         except (MocapError, RuntimeError) as exc:
+            self.mocap_errors += 1
+            if self.mocap_errors in (1, 10, 100) or self.mocap_errors % 1000 == 0:
+                log.warning("agent %d: mocap not forwarded (%d so far): %s", self.agent_id, self.mocap_errors, exc)
+            return False
+        self.mocap_sent += 1
+        if pose.meas_time > 0:
+            self._mocap_latency.append(self.clock() - pose.meas_time)
+        return True
+
+    def _monotonic_us(self, meas_time: float) -> int:
+        """A capture time (swarm clock) as MAVSDK's Mocap plugin reads time_usec: microseconds of this
+        computer's monotonic clock (std::chrono::steady_clock, CLOCK_MONOTONIC), which it shifts by its
+        timesync offset (none here, see connect). PX4 uses the arrival time on this link instead."""
+        if not meas_time > 0:
+            return 0
+        return max(1, int(round((meas_time - self.clock() + time.monotonic()) * 1e6)))
+
+    def _forward_odometry_ned(self, pose: Pose, velocity) -> bool:
+        """ODOMETRY in MAV_FRAME_LOCAL_NED, velocity too (child frame LOCAL_NED), estimator VISION,
+        through MavlinkDirect: PX4 v1.16 publishes it as vehicle_visual_odometry with a NED pose and
+        velocity frame, which EKF2 fuses as vision position, yaw and (EKF2_EV_CTRL bit 2) velocity, and
+        aligns its heading from as with VISION_POSITION_ESTIMATE. MAVSDK's Mocap plugin cannot send
+        this frame (its MOCAP_NED is a frame PX4 drops). Variances are left to EKF2_EVP_NOISE,
+        EKF2_EVV_NOISE and EKF2_EVA_NOISE (null in the JSON is NaN on the wire). One message carries
+        the whole pose: vision split over two messages makes EKF2 stop and restart (and reset) each
+        fusion on every other sample."""
+        import json
+
+        direct, raw = self._direct, self._raw
+        if direct is None or raw is None:
+            return False
+        try:
+            p_ned, q_ned = enu_pose_to_ned(pose.position, pose.quaternion)
+            v = pose.velocity if pose.velocity is not None else velocity
+            v_ned = enu_to_ned(v) if v is not None and np.all(np.isfinite(v)) else None
+        except ValueError as exc:
+            self.mocap_errors += 1
+            log.warning("agent %d: mocap pose not forwarded: %s", self.agent_id, exc)
+            return False
+        q = np.asarray(q_ned, dtype=float)
+        q = q / np.linalg.norm(q)
+        fields = {"time_usec": self._monotonic_us(pose.meas_time),
+                  "frame_id": 1, "child_frame_id": 1,  # MAV_FRAME_LOCAL_NED for the pose and the velocity
+                  "x": float(p_ned[0]), "y": float(p_ned[1]), "z": float(p_ned[2]), "q": [float(c) for c in q],
+                  "vx": None, "vy": None, "vz": None, "rollspeed": None, "pitchspeed": None, "yawspeed": None,
+                  "pose_covariance": [None] * 21, "velocity_covariance": [None] * 21,
+                  "reset_counter": 0, "estimator_type": 1, "quality": 100}  # MAV_ESTIMATOR_TYPE_VISION
+        if v_ned is not None:
+            fields.update(vx=float(v_ned[0]), vy=float(v_ned[1]), vz=float(v_ned[2]))
+        try:
+            from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+            target = raw.get_system_id()
+            direct.send_message(MavlinkMessage(message_name="ODOMETRY", target_system_id=target,
+                                               fields_json=json.dumps(fields)))
+        except Exception as exc:
             self.mocap_errors += 1
             if self.mocap_errors in (1, 10, 100) or self.mocap_errors % 1000 == 0:
                 log.warning("agent %d: mocap not forwarded (%d so far): %s", self.agent_id, self.mocap_errors, exc)

@@ -461,7 +461,14 @@ class Commander:
                 q = np.array(msg.q, dtype=float)
                 if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0:
                     vel = quat_to_matrix(q) @ v_in
-        self._ev = _EvSample(now, pos, vel, "ODOMETRY")
+        self._ev = _EvSample(now, pos, vel, "ODOMETRY", self._sync_stamp(msg.time_usec, now))
+
+    @staticmethod
+    def _ev_usable(ev: _EvSample) -> bool:
+        """EKF2 fuses a vision sample at its measurement time: fresh (arrived in the last 0.5 s) and
+        stamped neither in the future (it never leaves the buffer) nor stale."""
+        now = time.monotonic()
+        return now - ev.t < 0.5 and -0.05 < now - ev.t_sample < 0.5
 
     def _est(self) -> tuple[np.ndarray, np.ndarray]:
         """The "estimator": truth, replaced by external vision on the axes EKF2_EV_CTRL fuses (if fresh)."""
@@ -469,7 +476,7 @@ class Commander:
         p[2] -= self.ground_z  # NED down: the estimate's height bias
         ev = self._ev
         ctrl = int(self._params["EKF2_EV_CTRL"])
-        if ev is not None and ctrl and time.monotonic() - ev.t < 0.5:
+        if ev is not None and ctrl and self._ev_usable(ev):
             if ctrl & 1:
                 p[0:2] = ev.position[0:2]
             if ctrl & 2:

@@ -78,6 +78,7 @@ _STREAM_DEFAULT_HZ: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_ODOMETRY: 30.0,
     mavlink.MAVLINK_MSG_ID_ALTITUDE: 10.0,
     mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    mavlink.MAVLINK_MSG_ID_TIMESYNC: 10.0,  # PX4's requests (mavlink_main.cpp: TIMESYNC at 10 Hz on every link)
 }
 
 #: streams PX4 sends only when asked (SET_MESSAGE_INTERVAL), and their rate for an interval of 0
@@ -85,6 +86,10 @@ _ON_REQUEST_HZ: dict[int, float] = {mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
 
 _EARTH_RADIUS = 6371000.0  # CONSTANTS_RADIUS_OF_EARTH (lib/geo)
 _DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL default (PX4_HOME_LAT/LON/ALT)
+
+
+TIMESYNC_MAX_RTT_US = 10_000  # Timesync.hpp MAX_RTT_SAMPLE
+TIMESYNC_CONVERGENCE = 500  # Timesync.hpp CONVERGENCE_WINDOW: samples before sync_stamp converts
 
 
 class Link:
@@ -226,7 +231,8 @@ class Link:
             self._on_odometry(msg, now)
         elif mtype == "VISION_POSITION_ESTIMATE":
             self.vision_position_count += 1
-            self._ev = _EvSample(now, np.array([msg.x, msg.y, msg.z], dtype=float), None, "VISION_POSITION_ESTIMATE")
+            self._ev = _EvSample(now, np.array([msg.x, msg.y, msg.z], dtype=float), None, "VISION_POSITION_ESTIMATE",
+                                 self._sync_stamp(msg.usec, now))
         elif mtype == "PARAM_REQUEST_READ":
             if self._for_me(msg.target_system, msg.target_component):
                 self._on_param_read(msg)
@@ -240,8 +246,10 @@ class Link:
             if msg.target_system == 0 and msg.target_component == 0:  # a request (mavlink_main.cpp)
                 self._reply(self._mav.ping_encode(msg.time_usec, msg.seq, src[0], src[1]))
         elif mtype == "TIMESYNC":
-            if msg.tc1 == 0:  # request (MavlinkTimesync)
-                self._reply(self._mav.timesync_encode(time.monotonic_ns(), msg.ts1))
+            if msg.tc1 == 0:  # request (MavlinkTimesync): answered with our time
+                self._reply(self._mav.timesync_encode(self._hrt_us() * 1000, msg.ts1))
+            elif msg.tc1 > 0:  # the answer to one of ours
+                self._timesync_update(self._hrt_us(), msg.tc1, msg.ts1)
         elif mtype in ("MISSION_REQUEST_LIST", "MISSION_CLEAR_ALL", "MISSION_COUNT"):
             if self._for_me(msg.target_system, msg.target_component):
                 self._on_mission(msg, src)
@@ -307,6 +315,35 @@ class Link:
     def _time_boot_ms(self) -> int:
         return int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
 
+    # ------------------------------------------------------------------
+    # MAVLink timesync (lib/timesync/Timesync.cpp, mavlink_timesync.cpp)
+    # ------------------------------------------------------------------
+
+    def _hrt_us(self) -> int:
+        """hrt_absolute_time(): microseconds since boot."""
+        return int((time.monotonic() - self._t0) * 1e6)
+
+    def _timesync_update(self, now_us: int, tc1_ns: int, ts1_ns: int) -> None:
+        """An answer to our TIMESYNC request: a sample of the offset if its round trip is under 10 ms
+        (MAX_RTT_SAMPLE); converged after ``timesync_convergence`` samples (CONVERGENCE_WINDOW, 500)."""
+        if ts1_ns <= 0 or now_us - ts1_ns // 1000 >= TIMESYNC_MAX_RTT_US:
+            return
+        offset = (ts1_ns // 1000 + now_us - (tc1_ns // 1000) * 2) / 2  # local - remote, us
+        self._timesync_offset_us = offset if self.timesync_samples == 0 else \
+            0.9 * self._timesync_offset_us + 0.1 * offset
+        self.timesync_samples += 1
+
+    @property
+    def timesync_converged(self) -> bool:
+        return self.timesync_samples >= self.timesync_convergence
+
+    def _sync_stamp(self, usec: int, now: float) -> float:
+        """Timesync::sync_stamp on the time.monotonic() scale: the remote's ``usec`` in our time once
+        converged, else the arrival time ``now``."""
+        if self.timesync_converged:
+            return self._t0 + (int(usec) + self._timesync_offset_us) * 1e-6
+        return now
+
     def _landed_state(self) -> int:
         if self._landed:
             return mavlink.MAV_LANDED_STATE_ON_GROUND
@@ -357,7 +394,7 @@ class Link:
         if self._rc:
             present |= S.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
         ev = self._ev
-        if ev is not None and int(self._params["EKF2_EV_CTRL"]) and time.monotonic() - ev.t < 0.5:
+        if ev is not None and int(self._params["EKF2_EV_CTRL"]) and self._ev_usable(ev):
             present |= S.MAV_SYS_STATUS_SENSOR_VISION_POSITION
         enabled = present
         health = present
@@ -432,6 +469,8 @@ class Link:
                                          amsl - self._home[2], math.nan, -p[2]))
         elif msg_id == mavlink.MAVLINK_MSG_ID_SYSTEM_TIME:
             send(M.system_time_encode(int(time.time() * 1e6), tb))
+        elif msg_id == mavlink.MAVLINK_MSG_ID_TIMESYNC:  # a request: tc1 0, ts1 our time in ns
+            send(M.timesync_encode(0, self._hrt_us() * 1000))
         elif msg_id == mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:  # streams/HIL_STATE_QUATERNION.hpp: ground truth
             p, v, a = self._plant.p, self._plant.v, self._plant.a
             lat, lon, alt = self._ned_to_global(p)

@@ -38,9 +38,15 @@ class CommandRecord:
 
 @dataclass
 class _EvSample:
-    t: float
+    t: float  # arrival (time.monotonic())
     position: np.ndarray  # NED
     velocity: np.ndarray | None  # NED
     source: str
+    t_sample: float | None = None  # what EKF2 takes as its measurement time (time.monotonic() scale): PX4's
+    # sync_stamp of the message's time_usec, which is the arrival time until MAVLink timesync converges
+
+    def __post_init__(self):
+        if self.t_sample is None:
+            self.t_sample = self.t
 
 

@@ -48,6 +48,7 @@ from companion.models.autopilot import Body, LandDetector  # noqa: E402
 
 from .control import Controllers  # noqa: E402
 from .link import (  # noqa: E402
+    TIMESYNC_CONVERGENCE,
     _DEFAULT_HOME,
     _STREAM_DEFAULT_HZ,
     Link,  # noqa: E402
@@ -166,6 +167,11 @@ class PX4StandIn(Link, Commander, Controllers, Parameters):
         self._last_valid_sp: Setpoint | None = None
         self._setpoints: deque[Setpoint] = deque(maxlen=max_setpoints)
         self.setpoint_count = 0
+
+        # MAVLink timesync (answers to our TIMESYNC requests)
+        self.timesync_samples = 0
+        self.timesync_convergence = TIMESYNC_CONVERGENCE
+        self._timesync_offset_us = 0.0
 
         # external vision
         self._ev: _EvSample | None = None

@@ -82,6 +82,27 @@ def test_the_hold_latches_its_point_and_steers_back_to_it():
     assert v[0] < 0 and v[0] == pytest.approx(-cfg.vehicle.hold_kp * 0.2 - cfg.vehicle.hold_ki * cfg.T * 0.2)
 
 
+def test_the_hold_commands_the_velocity_in_the_autopilots_belief_low_passed_by_velocity_bias_tau():
+    cfg = make_config()
+    assert cfg.mocap.velocity_source == "estimator"
+    c = controller(cfg)
+    p, v_mocap, v_px4 = np.array([1.0, 2.0, 1.0]), np.zeros(3), np.array([0.1, 0.0, 0.0])
+    c.hold_setpoint(p, v3=v_mocap, v_vehicle=v_px4)
+    v, _ = c.hold_setpoint(p, v3=v_mocap, v_vehicle=v_px4)
+    a = cfg.T / (cfg.vehicle.velocity_bias_tau + cfg.T)
+    assert v[0] == pytest.approx(0.1 * (1 - (1 - a) ** 2))  # two low-pass steps towards the 0.1 m/s bias
+
+
+def test_a_velocity_bias_tau_of_zero_turns_the_correction_off():
+    cfg = make_config()
+    cfg = cfg.model_copy(update={"vehicle": cfg.vehicle.model_copy(update={"velocity_bias_tau": 0.0})})
+    c = controller(cfg)
+    p = np.array([1.0, 2.0, 1.0])
+    for _ in range(5):
+        v, _ = c.hold_setpoint(p, v3=np.zeros(3), v_vehicle=np.array([0.1, 0.0, 0.0]))
+    assert np.allclose(v, 0.0)
+
+
 def test_the_hold_follows_the_vehicle_until_the_autopilot_takes_our_setpoints():
     c = controller()
     c.hold_setpoint(np.array([0.0, 0.0, 1.0]), latch=False)

@@ -772,6 +772,37 @@ def test_raw_external_vision_counted_then_fused(raw):
     assert px4.position_ned == pytest.approx([0.0, 0.0, 0.0])  # the truth is unchanged
 
 
+def test_raw_vision_is_stamped_by_timesync_once_it_converges(raw):
+    """PX4 sends TIMESYNC requests at 10 Hz. Until its timesync has enough answers (CONVERGENCE_WINDOW),
+    a vision message counts at its arrival; after, at its own time_usec in PX4's clock. A stamp in
+    another clock (UNIX time) then lands decades away, and EKF2 never fuses it."""
+    px4, gcs = raw(params={"EKF2_EV_CTRL": 3})
+    px4.timesync_convergence = 5
+    assert gcs.wait("TIMESYNC", lambda m: m.tc1 == 0, 1.0) is not None  # a request
+    gcs.mav.vision_position_estimate_send(int(time.time() * 1e6), 3.0, 4.0, -0.5, 0, 0, 0)
+    assert wait_until(lambda: px4.vision_position_count == 1, 1.0)
+    assert px4.last_ev.t_sample == px4.last_ev.t  # not converged: the arrival time
+    assert fused_into_local_position(gcs, (3.0, 4.0, -0.5), since=time.monotonic())
+    local_t0 = time.monotonic()  # the GCS answers in its own clock, as MAVSDK with timesync on does
+    answered = 0
+    deadline = time.monotonic() + 3.0
+    while not px4.timesync_converged and time.monotonic() < deadline:
+        req = gcs.wait("TIMESYNC", lambda m: m.tc1 == 0, 0.5, since=time.monotonic())
+        if req is not None:
+            gcs.mav.timesync_send(int((time.monotonic() - local_t0) * 1e9), req.ts1)
+            answered += 1
+    assert px4.timesync_converged and answered >= 5
+    t_cap = time.monotonic() - 0.02  # captured 20 ms ago, stamped in the GCS's clock
+    gcs.mav.vision_position_estimate_send(int((t_cap - local_t0) * 1e6), 1.0, 1.0, -1.0, 0, 0, 0)
+    assert wait_until(lambda: px4.vision_position_count == 2, 1.0)
+    assert px4.last_ev.t_sample == pytest.approx(t_cap, abs=0.005)
+    gcs.mav.vision_position_estimate_send(int(time.time() * 1e6), 5.0, 5.0, -1.0, 0, 0, 0)  # UNIX time
+    assert wait_until(lambda: px4.vision_position_count == 3, 1.0)
+    assert px4.last_ev.t_sample - time.monotonic() > 1e8  # decades ahead
+    lpn = gcs.wait("LOCAL_POSITION_NED", since=time.monotonic() + 0.05)
+    assert (lpn.x, lpn.y) != pytest.approx((5.0, 5.0), abs=0.5)  # not fused
+
+
 def test_raw_drop_and_restore_link(raw):
     px4, gcs = raw()
     t_drop = time.monotonic()

@@ -65,6 +65,19 @@ def test_the_ekf_origin_is_at_altitude_zero_and_the_bridge_keeps_sihs_home(tmp_p
     assert data["mocap"]["bridge"]["origin"][2] == home[2]
 
 
+def test_the_daemons_forward_vision_positions_unless_the_config_asks_for_vision_odometry(tmp_path):
+    cfg = load_config(SITL_EXAMPLE)
+    home = (47.397742, 8.545594, 489.4)
+    assert sitl.derive_sitl_config(cfg, tmp_path, 7447, home, tls=False)["vehicle"]["mocap_forward"] == \
+        "vision_position"
+    odo = cfg.model_copy(update={"vehicle": cfg.vehicle.model_copy(update={"mocap_forward": "vision_odometry"})})
+    assert sitl.derive_sitl_config(odo, tmp_path, 7447, home, tls=False)["vehicle"]["mocap_forward"] == \
+        "vision_odometry"
+    none = cfg.model_copy(update={"vehicle": cfg.vehicle.model_copy(update={"mocap_forward": "none"})})
+    assert sitl.derive_sitl_config(none, tmp_path, 7447, home, tls=False)["vehicle"]["mocap_forward"] == \
+        "vision_position"  # SITL's EKF2 has no other position source
+
+
 def test_a_bridge_that_exits_ends_the_wait_at_once_with_its_error(tmp_path):
     # a second run beside a first: its bridge cannot bind 14550 and exits; the harness had waited 90 s for
     # the agents and then said only "timed out"

@@ -89,6 +89,15 @@ def test_tracking_integral_is_bounded_by_i_max():
     assert v_sp == pytest.approx([0.3, 0.0])
 
 
+def test_kv_adds_the_velocity_error_at_the_instant_the_position_error_is_taken():
+    tr = Tracking(kp=0.0, ki=0.0, kv=0.5, shift=0.1, ff=1.0, jerk=0.0)
+    v_r, u, v = np.array([1.0, 0.0]), np.array([0.0, 2.0]), np.array([0.8, 0.3])
+    v_sp, _, _ = tracking_setpoint(np.zeros(2), v_r, u, np.zeros(2), np.zeros(2), np.zeros(2), 0.05, tr, v)
+    # v_r is the velocity at t_k + T/2; at t_k + shift it is v_r + (0.1 - 0.025) u = [1.0, 0.15]
+    base, _, _ = tracking_setpoint(np.zeros(2), v_r, u, np.zeros(2), np.zeros(2), np.zeros(2), 0.05, tr)
+    assert v_sp - base == pytest.approx(0.5 * (np.array([1.0, 0.15]) - v))
+
+
 def test_shift_tracks_the_reference_ahead_in_time():
     tr = Tracking(kp=1.0, ki=0.0, shift=0.1, ff=1.0, jerk=0.0)
     v_sp, _, _ = tracking_setpoint(np.zeros(2), np.array([1.0, 0.0]), np.array([0.0, 2.0]), np.zeros(2),

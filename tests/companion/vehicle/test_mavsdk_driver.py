@@ -140,7 +140,7 @@ def test_mocap_messages_as_px4_ekf2_needs_them():
     vehicle_mocap_odometry, which EKF2 never reads. Microsecond stamps of the measurement time."""
     from mavsdk.plugins.mocap import Odometry
 
-    v = MavsdkVehicle(VehicleConfig(driver="mavsdk", mocap_forward="odometry"), 1)
+    v = MavsdkVehicle(VehicleConfig(driver="mavsdk", mocap_forward="odometry"), 1, clock=lambda: 1700000000.2)
     v._mocap = rec = RecordingMocap()
     pose = Pose(meas_time=1700000000.123456, recv_time=1700000000.2, position=np.array([1.0, 2.0, 3.0]),
                 quaternion=yaw_quat(0.0), velocity=np.array([1.0, 0.0, 0.0]))
@@ -149,7 +149,8 @@ def test_mocap_messages_as_px4_ekf2_needs_them():
     assert kind == "odometry"
     assert od.frame_id == Odometry.MavFrame.LOCAL_FRD and int(od.frame_id.value) == 1  # MAVSDK sends MAV_FRAME 20
     assert od.estimator_type == Odometry.MavEstimatorType.VISION
-    assert od.time_usec == 1700000000123456
+    # the capture time on the monotonic clock MAVSDK reads time_usec in: 76.544 ms before now
+    assert od.time_usec == pytest.approx((time.monotonic() - 0.076544) * 1e6, abs=5e4)
     assert (od.position_body.x_m, od.position_body.y_m, od.position_body.z_m) == (2.0, 1.0, -3.0)
     assert (od.q.w, od.q.x, od.q.y, od.q.z) == pytest.approx((S, 0.0, 0.0, S))  # facing east: yaw 90
     assert (od.speed_body.x_m_s, od.speed_body.y_m_s, od.speed_body.z_m_s) == pytest.approx((1.0, 0.0, 0.0),
@@ -560,6 +561,63 @@ def test_mocap_forwarding_odometry_and_vision_position():
                 np.testing.assert_allclose(px4.last_ev.position, [0.5, -1.0, -1.0], atol=1e-6)
                 v.cfg = v.cfg.model_copy(update={"mocap_forward": "none"})
                 assert not v.forward_mocap(pose)
+            finally:
+                await v.close()
+
+    run(go())
+
+
+@needs_standin
+def test_vision_odometry_carries_the_mocap_velocity_in_local_ned():
+    """mocap_forward vision_odometry: one ODOMETRY in LOCAL_NED with the pose and the daemon's mocap
+    velocity (ENU in, NED on the wire), sent through MavlinkDirect as PX4 receives it."""
+    async def go():
+        inst = free_instance()
+        with standin(inst, EKF2_EV_CTRL=15) as px4:
+            v = vehicle(inst, mocap_forward="vision_odometry")
+            try:
+                await connected(v, px4)
+                now = time.time()
+                pose = Pose(meas_time=now - 0.01, recv_time=now, position=np.array([1.0, 2.0, 0.5]),
+                            quaternion=yaw_quat(90.0))
+                assert v.forward_mocap(pose, np.array([0.3, -0.2, 0.1]))
+                await until(lambda: px4.odometry_count >= 1, 1.0, "ODOMETRY")
+                ev = px4.last_ev
+                assert ev.source == "ODOMETRY"
+                np.testing.assert_allclose(ev.position, [2.0, 1.0, -0.5], atol=1e-6)
+                np.testing.assert_allclose(ev.velocity, [-0.2, 0.3, -0.1], atol=1e-6)
+                assert v.forward_mocap(pose)  # no velocity yet (the fit's first pose): the pose alone
+                await until(lambda: px4.odometry_count >= 2, 1.0, "the second ODOMETRY")
+                assert px4.last_ev.velocity is None
+                np.testing.assert_allclose(px4.last_ev.position, [2.0, 1.0, -0.5], atol=1e-6)
+                assert v.mocap_sent == 2 and v.mocap_errors == 0
+            finally:
+                await v.close()
+
+    run(go())
+
+
+@needs_standin
+def test_the_driver_never_lets_px4_timesync_restamp_the_vision():
+    """With MAVSDK's timesync enabled, MAVSDK answers PX4's TIMESYNC requests, PX4's timesync converges
+    (~50 s on SITL), and PX4 then reads each vision message's time_usec as its own time: EKF2 dropped
+    vision in flight. The driver leaves it off, so every pose counts at its arrival and is fused."""
+    async def go():
+        inst = free_instance()
+        with standin(inst, EKF2_EV_CTRL=11) as px4:
+            px4.timesync_convergence = 5  # half a second of answers, not PX4's 50 s
+            v = vehicle(inst)
+            try:
+                await connected(v, px4)
+                end = time.monotonic() + 2.0
+                while time.monotonic() < end:
+                    now = time.time()
+                    assert v.forward_mocap(Pose(now - 0.005, now, np.array([1.0, 2.0, 0.5]), yaw_quat(90.0)))
+                    await asyncio.sleep(0.02)
+                assert px4.sent["TIMESYNC"] >= 10  # PX4's requests went out
+                assert px4.timesync_samples == 0 and not px4.timesync_converged
+                assert px4.last_ev.t_sample == px4.last_ev.t  # the arrival time
+                np.testing.assert_allclose(v.state().position, [1.0, 2.0, 0.5], atol=1e-3)  # fused
             finally:
                 await v.close()
 
