@@ -368,6 +368,8 @@ class VehicleConfig(Strict):
                                                "(e: hover point - mocap position); 0.95 is PX4's MPC_XY_P")
     hold_ki: NonNeg = Field(0.0, description="1/s^2: integral gain of the hover; it removes what the autopilot's "
                                              "velocity estimate gets wrong for seconds at a time (SITL: 0.3)")
+    hold_kv: NonNeg = Field(0.0, description="the hover's velocity damping: v_sp -= hold_kv v, on the mocap "
+                                             "velocity (control.kv is the formation's)")
     velocity_bias_tau: NonNeg = Field(
         0.1, description="s: low-pass of the velocity-bias correction (with mocap.velocity_source estimator, every "
                          "velocity setpoint adds the low-passed autopilot velocity estimate minus the mocap's, "

@@ -228,6 +228,8 @@ class FormationController:
             self._hold_integral = np.clip(self._hold_integral + self.T * err, -HOLD_I_MAX / vc.hold_ki,
                                           HOLD_I_MAX / vc.hold_ki)
         v_sp = vc.hold_kp * err + vc.hold_ki * self._hold_integral
+        if vc.hold_kv > 0 and v3 is not None and np.all(np.isfinite(v3)):
+            v_sp = v_sp - vc.hold_kv * np.asarray(v3, dtype=float)
         # velocity only: a hold has no feed-forward
         return v_sp + self._velocity_bias(v3, v_vehicle), None
 

@@ -74,7 +74,10 @@ async def open_drivers(d) -> None:
         def on_pose(pose) -> None:  # every pose, at the mocap rate, into the velocity fit (the tick sees the newest)
             d.estimator.update(pose.meas_time, pose.position)
             if forward is not None and gate.allow(pose.meas_time):
-                forward(pose, d.estimator.velocity() if with_velocity else None)
+                if with_velocity:
+                    forward(pose, d.estimator.velocity())
+                else:
+                    forward(pose)
 
         d.mocap = drivers.make_mocap(cfg, d.id, d.vehicle, d.transport, d.drops, d.now, on_pose)
     d.telemetry = Telemetry(d.transport, d.prefix, d.id, d.dim, clock=d.now, on_error=d.event)

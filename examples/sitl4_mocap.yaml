@@ -60,11 +60,13 @@ vehicle:
   hover: offboard        # hover on the daemon's mocap-fed setpoints right after take-off, not in PX4's Hold
   hold_kp: 2.5            # 1.5 wandered 0.04-0.09 m rms in SITL hover; 2.5: 0.026-0.051 (smoothed truth, 2 runs)
   hold_ki: 0.3
+  hold_kv: 1.0            # velocity damping on the mocap velocity: SITL hover 0.019-0.033 m rms (0.030-0.052 without)
 
 control:                 # protocol (5) on an internal reference the vehicle tracks (docs/control.md)
   mode: reference
-  kp: 1.5                # SITL w = 0.5: Df 0.151, 0.156 (kp 1.0: 0.160-0.187); w = 1 the same. ki 0.3 with kp 1.5 wound up in the entry
+  kp: 1.5                # SITL w = 0.5: Df 0.151, 0.156 (kp 1.0: 0.160-0.187); kp 2.0 with kv 1.0 no better. ki 0.3 wound up in the entry, ki 0.5 with i_max 0.06: 0.200
   ki: 0.0
+  kv: 1.5                # velocity damping on the mocap velocity: SITL w = 0.5 Df 0.104-0.109 (kv 0: 0.147-0.157; 1.0: 0.106-0.123), w = 1 0.131
   ff: 1.2
   jerk: 0.15
   drag: 1.0              # 1/s: SIH's airframe drag, SIH_KDV / SIH_MASS = 1.0 N/(m/s) / 1 kg, paid as feed-forward

@@ -93,6 +93,17 @@ def test_the_hold_commands_the_velocity_in_the_autopilots_belief_low_passed_by_v
     assert v[0] == pytest.approx(0.1 * (1 - (1 - a) ** 2))  # two low-pass steps towards the 0.1 m/s bias
 
 
+def test_hold_kv_damps_the_hover_with_the_mocap_velocity():
+    cfg = make_config()
+    cfg = cfg.model_copy(update={"vehicle": cfg.vehicle.model_copy(update={"hold_kv": 0.8,
+                                                                          "velocity_bias_tau": 0.0})})
+    c = controller(cfg)
+    p = np.array([1.0, 2.0, 1.0])
+    c.hold_setpoint(p, v3=np.zeros(3))
+    v, _ = c.hold_setpoint(p, v3=np.array([0.2, -0.1, 0.0]))
+    assert v == pytest.approx([-0.16, 0.08, 0.0])
+
+
 def test_a_velocity_bias_tau_of_zero_turns_the_correction_off():
     cfg = make_config()
     cfg = cfg.model_copy(update={"vehicle": cfg.vehicle.model_copy(update={"velocity_bias_tau": 0.0})})

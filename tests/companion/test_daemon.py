@@ -824,6 +824,34 @@ def test_mocap_poses_reach_the_autopilot_at_most_at_mocap_forward_hz_and_the_est
     run(go())
 
 
+def test_vision_odometry_forwards_each_pose_with_the_mocap_velocity_estimate():
+    from companion.vehicle.sim import SimVehicle
+
+    class Recording(SimVehicle):
+        velocities: list = []
+
+        def forward_mocap(self, pose, velocity=None) -> bool:
+            Recording.velocities.append(velocity)
+            return True
+
+    async def go():
+        cfg = make_config()
+        cfg = cfg.model_copy(update={"mocap": cfg.mocap.model_copy(update={"driver": "zenoh"}),
+                                     "vehicle": cfg.vehicle.model_copy(update={"mocap_forward": "vision_odometry"})})
+        v = Recording(plant="ideal", T=cfg.T, home=np.zeros(3))
+        async with Fleet(cfg, ids=[1], vehicles={1: v}) as f:
+            d = f.daemons[1]
+            t0 = now() - 1.0
+            for n in range(50):  # 0.2 m/s east, 50 Hz
+                m = wire.Mocap(sender=1, seq=n, send_time=now(), frame=wire.Frame.ENU, meas_time=t0 + n * 0.02,
+                               position=(0.004 * n, 0.0, 0.5), quaternion=(1.0, 0.0, 0.0, 0.0))
+                f.ground.publish(keys.mocap(f.prefix, 1), m.encode())
+            await f.until(lambda: d.mocap.received == 50, 5, "every pose")
+            assert len(Recording.velocities) == 50
+            assert Recording.velocities[-1] == pytest.approx([0.2, 0.0, 0.0], abs=1e-6)  # the fit's, after the pose
+    run(go())
+
+
 def test_a_transitions_actions_reach_the_vehicle_after_the_previous_transitions():
     """FORMATION's offboard start is slow to be acknowledged (a loaded link) and the loop stalls meanwhile:
     FORMATION -> HOLD. The Hold must reach the vehicle after the offboard start, not before it, or the
