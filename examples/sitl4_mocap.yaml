@@ -66,7 +66,7 @@ control:                 # protocol (5) on an internal reference the vehicle tra
   mode: reference
   kp: 1.5                # SITL w = 0.5: Df 0.151, 0.156 (kp 1.0: 0.160-0.187); kp 2.0 with kv 1.0 no better. ki 0.3 wound up in the entry, ki 0.5 with i_max 0.06: 0.200
   ki: 0.0
-  kv: 1.5                # velocity damping on the mocap velocity: SITL w = 0.5 Df 0.104-0.109 (kv 0: 0.147-0.157; 1.0: 0.106-0.123), w = 1 0.131
+  kv: 1.0                # velocity damping on the mocap velocity: SITL w = 0.5 Df 0.106-0.123 (kv 0: 0.147-0.157; 1.5: 0.095-0.111), w = 1 0.135-0.143 (1.5 on a starved host: 0.28-1.06)
   ff: 1.2
   jerk: 0.15
   drag: 1.0              # 1/s: SIH's airframe drag, SIH_KDV / SIH_MASS = 1.0 N/(m/s) / 1 kg, paid as feed-forward
