@@ -987,10 +987,18 @@ class MavsdkVehicle(Vehicle):
                     time_usec=t_us, position_body=PositionBody(*map(float, p_ned)),
                     angle_body=AngleBody(roll, pitch, yaw), pose_covariance=Covariance([nan]), reset_counter=0))
         except (MocapError, RuntimeError) as exc:
-            self.mocap_errors += 1
-            if self.mocap_errors in (1, 10, 100) or self.mocap_errors % 1000 == 0:
-                log.warning("agent %d: mocap not forwarded (%d so far): %s", self.agent_id, self.mocap_errors, exc)
-            return False
+            return self._mocap_failed(exc)
+        return self._mocap_done(pose)
+
+    def _mocap_failed(self, exc: Exception) -> bool:
+        """Count a pose MAVSDK refused; log the 1st, 10th, 100th and every 1000th. False."""
+        self.mocap_errors += 1
+        if self.mocap_errors in (1, 10, 100) or self.mocap_errors % 1000 == 0:
+            log.warning("agent %d: mocap not forwarded (%d so far): %s", self.agent_id, self.mocap_errors, exc)
+        return False
+
+    def _mocap_done(self, pose: Pose) -> bool:
+        """Count a pose handed to MAVSDK and its capture -> send latency. True."""
         self.mocap_sent += 1
         if pose.meas_time > 0:
             self._mocap_latency.append(self.clock() - pose.meas_time)
@@ -1043,14 +1051,8 @@ class MavsdkVehicle(Vehicle):
             direct.send_message(MavlinkMessage(message_name="ODOMETRY", target_system_id=target,
                                                fields_json=json.dumps(fields)))
         except Exception as exc:
-            self.mocap_errors += 1
-            if self.mocap_errors in (1, 10, 100) or self.mocap_errors % 1000 == 0:
-                log.warning("agent %d: mocap not forwarded (%d so far): %s", self.agent_id, self.mocap_errors, exc)
-            return False
-        self.mocap_sent += 1
-        if pose.meas_time > 0:
-            self._mocap_latency.append(self.clock() - pose.meas_time)
-        return True
+            return self._mocap_failed(exc)
+        return self._mocap_done(pose)
 
 
 # ------------------------------------------------------------- MAVSDK's log

@@ -283,11 +283,11 @@ async def connected(v: MavsdkVehicle, px4, mode: AutopilotMode = AutopilotMode.H
 
 
 @contextlib.asynccontextmanager
-async def connected_standin():
-    """A fresh stand-in and the driver connected to it (closed after)."""
+async def connected_standin(cfg: dict | None = None, **params):
+    """A fresh stand-in (PX4 ``params``) and the driver (VehicleConfig ``cfg``) connected to it (closed after)."""
     inst = free_instance()
-    with standin(inst) as px4:
-        v = vehicle(inst)
+    with standin(inst, **params) as px4:
+        v = vehicle(inst, **(cfg or {}))
         try:
             await connected(v, px4)
             yield v, px4
@@ -535,6 +535,17 @@ def test_offboard_refused_gives_a_clear_error_after_the_retries():
     run(go())
 
 
+async def forwarded_odometry(v: MavsdkVehicle, px4, pose: Pose, *velocity):
+    """Forward ``pose`` (at ENU [1, 2, 0.5]) and return the ODOMETRY sample the stand-in took (NED)."""
+    n = px4.odometry_count
+    assert v.forward_mocap(pose, *velocity)
+    await until(lambda: px4.odometry_count > n, 1.0, "ODOMETRY")
+    ev = px4.last_ev
+    assert ev.source == "ODOMETRY"
+    np.testing.assert_allclose(ev.position, [2.0, 1.0, -0.5], atol=1e-6)
+    return ev
+
+
 @needs_standin
 def test_mocap_forwarding_odometry_and_vision_position():
     async def go():
@@ -544,13 +555,8 @@ def test_mocap_forwarding_odometry_and_vision_position():
             try:
                 await connected(v, px4)
                 now = time.time()
-                pose = Pose(meas_time=now - 0.01, recv_time=now, position=np.array([1.0, 2.0, 0.5]),
-                            quaternion=yaw_quat(90.0), velocity=np.array([0.3, -0.2, 0.1]))
-                assert v.forward_mocap(pose)
-                await until(lambda: px4.odometry_count >= 1, 1.0, "ODOMETRY")
-                ev = px4.last_ev
-                assert ev.source == "ODOMETRY"
-                np.testing.assert_allclose(ev.position, [2.0, 1.0, -0.5], atol=1e-6)
+                ev = await forwarded_odometry(v, px4, Pose(now - 0.01, now, np.array([1.0, 2.0, 0.5]), yaw_quat(90.0),
+                                                           velocity=np.array([0.3, -0.2, 0.1])))
                 np.testing.assert_allclose(ev.velocity, [-0.2, 0.3, -0.1], atol=1e-6)  # body FRD -> NED by PX4
                 await until(lambda: np.allclose(v.state().position, [1.0, 2.0, 0.5], atol=1e-3), 1.0,
                             "EKF2 (stand-in) position from mocap")
@@ -572,27 +578,14 @@ def test_vision_odometry_carries_the_mocap_velocity_in_local_ned():
     """mocap_forward vision_odometry: one ODOMETRY in LOCAL_NED with the pose and the daemon's mocap
     velocity (ENU in, NED on the wire), sent through MavlinkDirect as PX4 receives it."""
     async def go():
-        inst = free_instance()
-        with standin(inst, EKF2_EV_CTRL=15) as px4:
-            v = vehicle(inst, mocap_forward="vision_odometry")
-            try:
-                await connected(v, px4)
-                now = time.time()
-                pose = Pose(meas_time=now - 0.01, recv_time=now, position=np.array([1.0, 2.0, 0.5]),
-                            quaternion=yaw_quat(90.0))
-                assert v.forward_mocap(pose, np.array([0.3, -0.2, 0.1]))
-                await until(lambda: px4.odometry_count >= 1, 1.0, "ODOMETRY")
-                ev = px4.last_ev
-                assert ev.source == "ODOMETRY"
-                np.testing.assert_allclose(ev.position, [2.0, 1.0, -0.5], atol=1e-6)
-                np.testing.assert_allclose(ev.velocity, [-0.2, 0.3, -0.1], atol=1e-6)
-                assert v.forward_mocap(pose)  # no velocity yet (the fit's first pose): the pose alone
-                await until(lambda: px4.odometry_count >= 2, 1.0, "the second ODOMETRY")
-                assert px4.last_ev.velocity is None
-                np.testing.assert_allclose(px4.last_ev.position, [2.0, 1.0, -0.5], atol=1e-6)
-                assert v.mocap_sent == 2 and v.mocap_errors == 0
-            finally:
-                await v.close()
+        async with connected_standin({"mocap_forward": "vision_odometry"}, EKF2_EV_CTRL=15) as (v, px4):
+            now = time.time()
+            pose = Pose(now - 0.01, now, np.array([1.0, 2.0, 0.5]), yaw_quat(90.0))
+            ev = await forwarded_odometry(v, px4, pose, np.array([0.3, -0.2, 0.1]))
+            np.testing.assert_allclose(ev.velocity, [-0.2, 0.3, -0.1], atol=1e-6)
+            ev = await forwarded_odometry(v, px4, pose)  # no velocity yet (the fit's first pose): the pose alone
+            assert ev.velocity is None
+            assert v.mocap_sent == 2 and v.mocap_errors == 0
 
     run(go())
 
