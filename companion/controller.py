@@ -156,8 +156,9 @@ class FormationController:
         return dict(row[1])
 
     # ------------------------------------------------------------ setpoints
-    def formation_setpoint(self, k: int, p3, v3, now: float, v_vehicle=None):
-        """Protocol (5) for this agent at sample k: ((v_sp, a_ff), info for the record, the edges used)."""
+    def formation_setpoint(self, k: int, p3, v3, now: float, v_vehicle=None, v_measured: bool = True):
+        """Protocol (5) for this agent at sample k: ((v_sp, a_ff), info for the record, the edges used).
+        ``v_measured`` False: ``v3`` is a stand-in (no velocity fit yet), which kv must not damp on."""
         d = self.dim
         kappa = k - self.k0
         hp, hv, ha = self.h(kappa)
@@ -196,7 +197,8 @@ class FormationController:
             jerk = formation_jerk(self.h(kappa - 1)[2][self.slot], ha[self.slot], self.h(kappa + 1)[2][self.slot],
                                   self.T, self.tracking.shift)
             v_sp[:d], a_sp[:d], self._ref_integral = tracking_setpoint(
-                r_p, r_v, u, jerk, p3[:d], self._ref_integral, self.T, self.tracking, v3[:d])
+                r_p, r_v, u, jerk, p3[:d], self._ref_integral, self.T, self.tracking,
+                v3[:d] if v_measured else None)
             v_sp += self._velocity_bias(v3, v_vehicle)
             info["ref"] = {"p": r_p, "v": r_v, "anchored": bool(np.any(pulled))}
             self._ref = reference_step(r_p, r_v, u, self.T)

@@ -172,12 +172,14 @@ class Daemon:
         self._fire_all(self.sensor_checks.derive(self.sm, now, pose if fresh else None, vs, ctrl.ground_z))
         self._fire_all(self.link_checks.derive(self.neighbours.all_silent(now), self.input.ground_heard, now))
         p3, v3 = vs.position, vs.velocity
+        v_measured = True
         if fresh:
             p3 = pose.position
             if cfg.mocap.velocity_source == "vehicle":
                 v3 = vs.velocity
             else:
                 v3 = pose.velocity if pose.velocity is not None else self.estimator.velocity()
+                v_measured = v3 is not None
                 v3 = np.zeros(3) if v3 is None else v3
             self.telemetry.state(k, pose.meas_time, p3, v3, self.sm.phase.flight_mode, self.flags())
         out, setpoint, tick_info = self.sm.output, None, {}
@@ -185,7 +187,7 @@ class Daemon:
             if self.gather > 0:
                 await gather(self.neighbours, ctrl.in_neighbours(k - ctrl.k0), k, t_tick + self.gather, self.now,
                              self._arrived)
-            setpoint, tick_info, edges = ctrl.formation_setpoint(k, p3, v3, now, vs.velocity)
+            setpoint, tick_info, edges = ctrl.formation_setpoint(k, p3, v3, now, vs.velocity, v_measured)
             self.lost.update(edges)
             # axes = 2: a peer on the ground counts at ground level, so that flying over a landed one is no violation
             own, positions = self.neighbours.obstacles(now, p3, self.dim, float(p3[2]) - ctrl.ground_z)

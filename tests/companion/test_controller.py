@@ -141,6 +141,24 @@ def test_the_reference_starts_from_the_vehicle_and_restarts_after_a_pause():
     assert np.allclose(info["ref"]["p"], [-1.0, 0.0])
 
 
+def test_kv_does_not_damp_on_a_velocity_that_was_not_measured():
+    """No velocity fit yet (the first pose after a gap): the daemon passes zeros, which kv must not take
+    for a vehicle at rest and push the setpoint by kv times the reference's velocity."""
+    cfg = make_config()
+    cfg = cfg.model_copy(update={"control": cfg.control.model_copy(update={"mode": "reference", "kv": 1.0})})
+    plain = cfg.model_copy(update={"control": cfg.control.model_copy(update={"kv": 0.0})})
+    out = []
+    for c_cfg, measured in ((cfg, False), (plain, True), (cfg, True)):
+        c = controller(c_cfg)
+        c.begin(0)
+        p, v = np.array([0.3, 0.1, 0.5]), np.array([0.2, -0.1, 0.0])
+        c.formation_setpoint(0, p, v, now=0.0)
+        (v_sp, _), _, _ = c.formation_setpoint(1, p, np.zeros(3), now=0.05, v_measured=measured)
+        out.append(v_sp)
+    assert out[0] == pytest.approx(out[1])  # unmeasured: as without kv
+    assert out[2] != pytest.approx(out[1])  # measured zeros: damped
+
+
 def test_h_sampled_in_blocks_is_the_formation_sample_at_every_kappa_also_after_a_formation_change():
     """h(kappa) is computed H_BLOCK samples at a time and cached: each value is sample()'s own at that kappa,
     in any order of asking (a neighbour's older sample, a jump ahead), and a new formation is never answered
