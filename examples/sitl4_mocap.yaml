@@ -50,7 +50,7 @@ safety:
   max_acceleration: 3.0
   geofence: {min: [-5.0, -5.0, 0.0], max: [5.0, 5.0, 3.0]}
   min_separation: 0.3
-  # four SIH + four daemons + the bridge on 2 cores starve every loop for 0.2-0.5 s at once (README, SITL):
+  # four SIH + four daemons + the bridge on 2 cores starve every loop for 0.2-0.5 s at once (docs/sitl_history.md):
   # 0.2 s ended runs in LoopStalled. A drone's own Pi keeps the default 0.2.
   watchdog_timeout: 0.5
 

@@ -64,13 +64,13 @@ MOCAP_PARAMS: dict[str, float] = {
     "EKF2_GPS_CTRL": 0,
     "EKF2_MAG_TYPE": 5,  # no magnetometer fusion (vision yaw)
     "EKF2_BARO_CTRL": 0,
-    "EKF2_EV_DELAY": 5,  # ms: the bridge -> daemon -> MAVLink latency measured here (README)
+    "EKF2_EV_DELAY": 5,  # ms: the bridge -> daemon -> MAVLink latency measured here (docs/flying.md, section 2)
     "EKF2_EVP_NOISE": 0.01,  # m: the bridge's de-quantized truth is good to ~1 mm; 0.01 is the parameter's minimum
     # SIH's simulated IMU noise (simulator_sih/sih.cpp, armed: accelerometer std 0.5 / 1.7 / 1.4 m/s^2, gyro
     # 0.14 / 0.07 / 0.03 rad/s per body axis, at 250 Hz) is 3-10 times what EKF2's defaults (0.35, 0.015) assume:
     # at EKF2's 100 Hz that is about 1.0 m/s^2 and 0.1 rad/s, the parameters' maxima. With the defaults EKF2
     # trusted its IMU over the vision and its velocity estimate was 0.12-0.13 m/s rms off the mocap's (0.08-0.10
-    # with these; README, SITL)
+    # with these; docs/sitl_history.md)
     "EKF2_ACC_NOISE": 1.0,
     "EKF2_GYR_NOISE": 0.1,
     "EKF2_EVA_NOISE": 0.05,  # rad
@@ -176,7 +176,7 @@ def derive_sitl_config(cfg: SwarmConfig, out: Path, port: int, origin, tls: bool
     if data["vehicle"].get("mocap_forward") != "vision_odometry":
         data["vehicle"]["mocap_forward"] = "vision_position"
     # the EKF origin at SIH's home, but at altitude 0 (EkfOrigin.altitude): with SIH's 489 m, a mocap outage
-    # reset EKF2's local z by +489 m and PX4's Hold climbed to 5-7 m (README)
+    # reset EKF2's local z by +489 m and PX4's Hold climbed to 5-7 m (docs/sitl_history.md)
     data["vehicle"]["ekf_origin"] = {**data["vehicle"].get("ekf_origin", {}), "mode": "auto",
                                      "latitude": origin[0], "longitude": origin[1], "altitude": 0.0}
     for a in data["agents"]:

@@ -193,7 +193,7 @@ class Swarm:
         with ``rt_priority``, SCHED_FIFO at the daemons' priority, so that neither starves nor preempts the
         other. On a real swarm they run on the ground and the daemons cannot starve them; here, at SCHED_OTHER
         beside FIFO daemons and PX4's FIFO threads, the bridge lost 2-27 % of the SITL truth on a busy 2-core
-        machine (README, SITL)."""
+        machine (docs/sitl_history.md)."""
         return None if self.rt_priority is None else functools.partial(_enter_fifo, self.rt_priority)
 
     def connect(self) -> list[str]:
