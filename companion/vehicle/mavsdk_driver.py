@@ -954,17 +954,17 @@ class MavsdkVehicle(Vehicle):
         mode = self.cfg.mocap_forward
         if mode == "none" or self._mocap is None:
             return False
-        if mode == "vision_odometry":
-            return self._forward_odometry_ned(pose, velocity)
-        from mavsdk.plugins.mocap import (AngleBody, AngularVelocityBody, Covariance, MocapError, Odometry,
-                                          PositionBody, Quaternion, SpeedBody, VisionPositionEstimate)
-
         try:
             p_ned, q_ned = enu_pose_to_ned(pose.position, pose.quaternion)
         except ValueError as exc:
             self.mocap_errors += 1
             log.warning("agent %d: mocap pose not forwarded: %s", self.agent_id, exc)
             return False
+        if mode == "vision_odometry":
+            return self._forward_odometry_ned(pose, p_ned, q_ned, velocity)
+        from mavsdk.plugins.mocap import (AngleBody, AngularVelocityBody, Covariance, MocapError, Odometry,
+                                          PositionBody, Quaternion, SpeedBody, VisionPositionEstimate)
+
         t_us = self._monotonic_us(pose.meas_time)
         nan = math.nan
         try:
@@ -1012,7 +1012,7 @@ class MavsdkVehicle(Vehicle):
             return 0
         return max(1, int(round((meas_time - self.clock() + time.monotonic()) * 1e6)))
 
-    def _forward_odometry_ned(self, pose: Pose, velocity) -> bool:
+    def _forward_odometry_ned(self, pose: Pose, p_ned: np.ndarray, q_ned: np.ndarray, velocity) -> bool:
         """ODOMETRY in MAV_FRAME_LOCAL_NED, velocity too (child frame LOCAL_NED), estimator VISION,
         through MavlinkDirect: PX4 v1.16 publishes it as vehicle_visual_odometry with a NED pose and
         velocity frame, which EKF2 fuses as vision position, yaw and (EKF2_EV_CTRL bit 2) velocity, and
@@ -1026,19 +1026,12 @@ class MavsdkVehicle(Vehicle):
         direct, raw = self._direct, self._raw
         if direct is None or raw is None:
             return False
-        try:
-            p_ned, q_ned = enu_pose_to_ned(pose.position, pose.quaternion)
-            v = pose.velocity if pose.velocity is not None else velocity
-            v_ned = enu_to_ned(v) if v is not None and np.all(np.isfinite(v)) else None
-        except ValueError as exc:
-            self.mocap_errors += 1
-            log.warning("agent %d: mocap pose not forwarded: %s", self.agent_id, exc)
-            return False
-        q = np.asarray(q_ned, dtype=float)
-        q = q / np.linalg.norm(q)
+        v = pose.velocity if pose.velocity is not None else velocity
+        v_ned = enu_to_ned(v) if v is not None and np.all(np.isfinite(v)) else None
         fields = {"time_usec": self._monotonic_us(pose.meas_time),
                   "frame_id": 1, "child_frame_id": 1,  # MAV_FRAME_LOCAL_NED for the pose and the velocity
-                  "x": float(p_ned[0]), "y": float(p_ned[1]), "z": float(p_ned[2]), "q": [float(c) for c in q],
+                  "x": float(p_ned[0]), "y": float(p_ned[1]), "z": float(p_ned[2]),
+                  "q": [float(c) for c in q_ned],  # unit norm (enu_pose_to_ned), as PX4 checks to 1e-5
                   "vx": None, "vy": None, "vz": None, "rollspeed": None, "pitchspeed": None, "yawspeed": None,
                   "pose_covariance": [None] * 21, "velocity_covariance": [None] * 21,
                   "reset_counter": 0, "estimator_type": 1, "quality": 100}  # MAV_ESTIMATOR_TYPE_VISION

@@ -42,11 +42,7 @@ class _EvSample:
     position: np.ndarray  # NED
     velocity: np.ndarray | None  # NED
     source: str
-    t_sample: float | None = None  # what EKF2 takes as its measurement time (time.monotonic() scale): PX4's
-    # sync_stamp of the message's time_usec, which is the arrival time until MAVLink timesync converges
-
-    def __post_init__(self):
-        if self.t_sample is None:
-            self.t_sample = self.t
+    t_sample: float  # what EKF2 takes as its measurement time (time.monotonic() scale): PX4's sync_stamp of
+    # the message's time_usec, which is the arrival time until MAVLink timesync converges
 
 
