@@ -5,7 +5,8 @@
 Runs the multi-process harness (a zenoh router, N `companion --id i`
 processes on the sim vehicle), flies `duration` s of formation, and reports
 per daemon: tick jitter (wake lateness after the tick instant: p50, p99,
-max), per-tick compute time, mocap-in to setpoint-out latency (p50, p99),
+max), per-tick compute time (waking to the setpoint out, less the wait for the
+neighbours' sample k, shown beside it as the gather wait), mocap-in to setpoint-out latency (p50, p99),
 CPU use of one core and resident memory during formation (from /proc), and how
 busy the machine was meanwhile (and how much time its hypervisor stole).
 ``--threads`` also prints each daemon's CPU per thread (Python's own threads
@@ -131,11 +132,13 @@ def main() -> None:
           + (f"; profiles in {out}" if args.profile else "")
           + f"; the machine ({os.cpu_count()} cores) {m['busy_percent']:.0f} % busy, {m['steal_percent']:.1f} % stolen")
     print(f"{'agent':>5} {'jitter p50/p99/max ms':>24} {'compute p50/p99 ms':>19} {'latency p50/p99 ms':>19}"
-          f" {'CPU %':>6} {'RSS MB':>7}")
+          f" {'gather wait p50/p99 ms':>23} {'CPU %':>6} {'RSS MB':>7}")
     for i, r in rows.items():
         j, c, lat = r["jitter_ms"], r["compute_ms"], r["mocap_to_setpoint_ms"]
+        g = r.get("gather_ms") or {"p50": float("nan"), "p99": float("nan")}
         print(f"{i:>5} {j['p50']:>8.3f}/{j['p99']:.3f}/{j['max']:.2f} {c['p50']:>10.3f}/{c['p99']:.3f}"
-              f" {lat['p50']:>10.3f}/{lat['p99']:.3f} {r['cpu_percent']:>6.2f} {r['rss_mb']:>7.1f}")
+              f" {lat['p50']:>10.3f}/{lat['p99']:.3f} {g['p50']:>14.3f}/{g['p99']:.3f}"
+              f" {r['cpu_percent']:>6.2f} {r['rss_mb']:>7.1f}")
         if args.threads:
             print("      CPU % by thread: " + ", ".join(f"{n} {c:.2f}" for n, c in r["cpu_percent_by_thread"].items()
                                                        if c > 0))

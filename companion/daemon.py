@@ -156,6 +156,7 @@ class Daemon:
     # ----------------------------------------------------------------- tick
     async def tick(self, k: int, late: float) -> None:
         t_tick, now, cfg, ctrl = self.clock.t_of(k), self.now(), self.cfg, self.ctrl
+        cpu0 = time.thread_time()  # compute's wall time less its CPU time is the time the host gave to others
         self.stats.missed = self.loop.missed
         pending, self._pending = self._pending, []
         self._fire_all(pending)
@@ -182,11 +183,15 @@ class Daemon:
                 v_measured = v3 is not None
                 v3 = np.zeros(3) if v3 is None else v3
             self.telemetry.state(k, pose.meas_time, p3, v3, self.sm.phase.flight_mode, self.flags())
-        out, setpoint, tick_info = self.sm.output, None, {}
+        out, setpoint, tick_info, waited = self.sm.output, None, {}, 0.0
         if out == S.Output.STREAM_FORMATION and fresh and ctrl.k0 is not None and k >= ctrl.k0:
             if self.gather > 0:
+                g0, gcpu0 = self.now(), time.thread_time()
                 await gather(self.neighbours, ctrl.in_neighbours(k - ctrl.k0), k, t_tick + self.gather, self.now,
                              self._arrived)
+                waited = self.now() - g0
+                cpu0 += time.thread_time() - gcpu0  # the other callbacks the loop ran meanwhile are not the tick's
+                self.stats.gather.append(waited)
             setpoint, tick_info, edges = ctrl.formation_setpoint(k, p3, v3, now, vs.velocity, v_measured)
             self.lost.update(edges)
             # axes = 2: a peer on the ground counts at ground level, so that flying over a landed one is no violation
@@ -211,12 +216,16 @@ class Daemon:
             self.watchdog.kick(streaming=setpoint is not None)
         self.stats.ticks += 1
         self.stats.lateness.append(late)
-        self.stats.compute.append(self.now() - now)
+        compute = self.now() - now - waited  # the tick's own time: waking to here, less the gather wait
+        cpu = time.thread_time() - cpu0
+        self.stats.compute.append(compute)
+        self.stats.cpu.append(cpu)
         if self.recorder is not None:
             self.recorder.tick(k=k, t=t_tick, mode=self.sm.phase.name,
                                own={"p": p3, "v": v3, "meas_time": pose.meas_time if pose else None},
                                vehicle={"p": vs.position, "v": vs.velocity, "mode": vs.mode.value},
-                               timing={"wake_late_ms": late * 1e3, "compute_ms": (self.now() - now) * 1e3,
+                               timing={"wake_late_ms": late * 1e3, "compute_ms": compute * 1e3,
+                                       "gather_ms": waited * 1e3, "cpu_ms": cpu * 1e3,
                                        "mocap_age_ms": (now - pose.meas_time) * 1e3 if pose else None},
                                **tick_info)
         if now - self._last_health >= 1.0:

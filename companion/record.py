@@ -149,7 +149,9 @@ TICK_SCHEMA = {
         "Df_local": _num("m (mixed p/v units), ||x_i(k) - h_i(k)||_2"),
         "timing": _obj("loop timing", {
             "wake_late_ms": _num("ms, how late the tick woke"),
-            "compute_ms": _num("ms, time to compute u"),
+            "compute_ms": _num("ms, the tick's own time, from waking to the setpoint out, less gather_ms"),
+            "gather_ms": _num("ms, the tick's wait for its in-neighbours' sample k (at most the gather window)"),
+            "cpu_ms": _num("ms, the loop thread's CPU time in compute_ms (the rest: the host ran others)"),
             "mocap_age_ms": _num("ms, age of the own measurement at the tick"),
         }),
     },

@@ -22,7 +22,9 @@ from . import keys, wire
 @dataclass
 class LoopStats:
     lateness: deque = field(default_factory=lambda: deque(maxlen=1200))  # s
-    compute: deque = field(default_factory=lambda: deque(maxlen=1200))  # s
+    compute: deque = field(default_factory=lambda: deque(maxlen=1200))  # the tick's own time (no gather wait), s
+    gather: deque = field(default_factory=lambda: deque(maxlen=1200))  # waiting for the neighbours' sample k, s
+    cpu: deque = field(default_factory=lambda: deque(maxlen=1200))  # the loop thread's CPU time in compute, s
     latency: deque = field(default_factory=lambda: deque(maxlen=1200))  # mocap received -> setpoint out, s
     ticks: int = 0
     missed: int = 0
@@ -40,6 +42,8 @@ class LoopStats:
             "jitter_ms": {**self.p50_p99_ms(self.lateness),
                           "max": (max(self.lateness) * 1e3) if self.lateness else float("nan")},
             "compute_ms": self.p50_p99_ms(self.compute),
+            "gather_ms": self.p50_p99_ms(self.gather),
+            "compute_cpu_ms": self.p50_p99_ms(self.cpu),
             "mocap_to_setpoint_ms": self.p50_p99_ms(self.latency),
         }
 

@@ -21,7 +21,8 @@ it hears on the mocap keys:
   epoch);
 * Df(t) = ||x(t) - h(t)|| over all agents (positions and velocities, eq. (20)),
   and the relative error with the mean offset removed, from the truth;
-* each daemon's tick compute time (p50/p99) and missed deadlines from its exit
+* each daemon's tick compute time (p50/p99; without its wait for the
+  neighbours' sample k, which is the gather wait beside it) and missed deadlines from its exit
   line, and every transition from its log.
 
 It writes DIR/summary.json, DIR/truth.csv and figures, and leaves no PX4

@@ -78,6 +78,26 @@ def test_measured_tau_matches_an_injected_delay():
     run(go())
 
 
+def test_the_tick_compute_time_leaves_out_the_wait_for_the_neighbours_sample_k():
+    async def go():
+        cfg = make_config()
+        bus = MemoryBus()
+        bus.set_link("agent4", "agent1", delay=0.006)  # inside the gather window (0.2 T = 10 ms); agent 1 hears 4
+        async with Fleet(cfg, bus=bus) as f:
+            await f.formation()
+            d1 = f.daemons[1]
+            d1.stats.compute.clear()
+            d1.stats.gather.clear()
+            await asyncio.sleep(2.0)
+            waits, compute = np.array(d1.stats.gather), np.array(d1.stats.compute)
+            # on virtual time the tick itself takes no time: all of it is the wait for agent 4's sample k
+            assert len(waits) >= 30 and np.max(waits) == pytest.approx(0.006, abs=1e-3)
+            assert np.max(compute) < 1e-3
+            summary = d1.stats.summary()
+            assert summary["gather_ms"]["p99"] == pytest.approx(6.0, abs=1.0) and summary["compute_ms"]["p99"] < 1.0
+    run(go())
+
+
 def test_edge_drops_above_tau_max_and_comes_back():
     async def go():
         cfg = make_config()
