@@ -388,11 +388,6 @@ class VehicleConfig(Strict):
         50.0, description="the most mocap poses a second forwarded to the autopilot (the daemon's own velocity "
                           "estimate still takes every pose): PX4 wants vision at 30-50 Hz, and each one costs "
                           "the daemon a MAVLink message")
-    quiet_streams: bool = Field(
-        True, description="stop the streams PX4 sends on the companion link that the daemon never reads "
-                          "(ATTITUDE 100 Hz, ATTITUDE_QUATERNION and HIGHRES_IMU 50 Hz, ODOMETRY 30 Hz in PX4's "
-                          "onboard mode): MAVSDK parses every message it receives. Until PX4 reboots; false: leave "
-                          "PX4's rates (another program reads them on the same link)")
     ekf_origin: EkfOrigin = Field(default_factory=lambda: EkfOrigin(),
                                   description="the EKF2 global origin set for flight without GNSS")
     set_parameters: dict[str, float] = Field(

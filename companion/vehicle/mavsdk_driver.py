@@ -34,9 +34,7 @@ and the MAVSDK/PX4 sources and checked against a MAVLink stand-in:
   rate), position/velocity with LOCAL_POSITION_NED. GLOBAL_POSITION_INT (only
   "EKF2 has a global position" is read from it) is asked for at
   GLOBAL_POSITION_HZ instead of PX4's 50 Hz; the attitude is not subscribed
-  (nothing used it): fewer Python callbacks competing with the tick. With
-  ``vehicle.quiet_streams`` (default) the streams nothing reads are stopped
-  (UNUSED_STREAMS): MAVSDK's core still parses every message it receives.
+  (nothing used it): fewer Python callbacks competing with the tick.
 * Mocap: ``Mocap.set_odometry`` with ``frame_id`` LOCAL_FRD (MAV_FRAME 20;
   MAVSDK fills child_frame_id BODY_FRD). PX4 1.16's handle_message_odometry
   accepts pose frames LOCAL_NED/ENU/FRD/FLU; MAVSDK's other choice,
@@ -91,12 +89,6 @@ COMMAND_TIMEOUT = 10.0  # s: bound on one MAVSDK command (MAVSDK retries and tim
 PARAM_TIMEOUT = 5.0  # s: bound on one parameter read/write
 PREFLIGHT_WAIT = 5.0  # s: preflight waits this long for the first health and battery telemetry
 GLOBAL_POSITION_HZ = 2.0  # GLOBAL_POSITION_INT asked for (PX4 default 50 Hz); fresh within 1 s: see _origin_monitor
-#: PX4's onboard-mode streams that nothing here reads (vehicle.quiet_streams stops them): the Telemetry setter
-#: that sends SET_MESSAGE_INTERVAL for each, and PX4's rate (mavlink_main.cpp, MAVLINK_MODE_ONBOARD)
-UNUSED_STREAMS = (("ATTITUDE", "set_rate_attitude_euler", 100.0),
-                  ("ATTITUDE_QUATERNION", "set_rate_attitude_quaternion", 50.0),
-                  ("HIGHRES_IMU", "set_rate_imu", 50.0),
-                  ("ODOMETRY", "set_rate_odometry", 30.0))
 ORIGIN_RETRY = 3.0  # s between SET_GPS_GLOBAL_ORIGIN attempts while EKF2 shows no global position
 ORIGIN_ATTEMPTS = 5
 LATENCY_REPORT_AFTER = 200  # forwarded poses before the mocap latency vs EKF2_EV_DELAY is reported
@@ -347,8 +339,6 @@ class MavsdkVehicle(Vehicle):
             await self._teardown()
             raise
         await self._set_global_position_rate()
-        if self.cfg.quiet_streams:
-            await self._quiet_unused_streams()
         self._tasks = [asyncio.create_task(self._stream_loop(), name=f"mavsdk-stream-{self.agent_id}"),
                        asyncio.create_task(self._link_monitor(), name=f"mavsdk-link-{self.agent_id}")]
         if self.cfg.ekf_origin.mode == "auto" and self.cfg.mocap_forward != "none":
@@ -366,19 +356,6 @@ class MavsdkVehicle(Vehicle):
         except Exception as exc:  # noqa: BLE001 - a refused or unanswered rate request is only a cost
             log.info("agent %d: GLOBAL_POSITION_INT rate not set (%s); it stays at the autopilot's", self.agent_id,
                      exc)
-
-    async def _quiet_unused_streams(self) -> None:
-        """Stop UNUSED_STREAMS (MAVSDK: a negative rate is SET_MESSAGE_INTERVAL -1): in SITL they were some 230
-        of the 400 messages a second MAVSDK parsed for this daemon. Not fatal: a refused or unanswered request
-        leaves that stream at the autopilot's rate."""
-        loop = asyncio.get_running_loop()
-        results = await asyncio.gather(*(  # at once: an autopilot that does not answer costs one timeout, not four
-            asyncio.wait_for(loop.run_in_executor(None, getattr(self._telemetry, setter), -1.0), COMMAND_TIMEOUT)
-            for _name, setter, _hz in UNUSED_STREAMS), return_exceptions=True)
-        stopped = [n for (n, _, _), r in zip(UNUSED_STREAMS, results) if not isinstance(r, BaseException)]
-        left = [f"{n} ({r})" for (n, _, _), r in zip(UNUSED_STREAMS, results) if isinstance(r, BaseException)]
-        log.info("agent %d: streams the daemon does not read, stopped: %s%s", self.agent_id,
-                 ", ".join(stopped) or "none", f"; left at the autopilot's rate: {', '.join(left)}" if left else "")
 
     def _subscribe(self) -> None:
         tel = self._telemetry

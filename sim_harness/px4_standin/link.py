@@ -76,7 +76,6 @@ _STREAM_DEFAULT_HZ: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE: 20.0,
     mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 30.0,
     mavlink.MAVLINK_MSG_ID_ODOMETRY: 30.0,
-    mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: 10.0,  # PX4's onboard mode: 50 Hz (fewer here: nothing reads it)
     mavlink.MAVLINK_MSG_ID_ALTITUDE: 10.0,
     mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
     mavlink.MAVLINK_MSG_ID_TIMESYNC: 10.0,  # PX4's requests (mavlink_main.cpp: TIMESYNC at 10 Hz on every link)
@@ -463,12 +462,6 @@ class Link:
             send(M.odometry_encode(int((time.monotonic() - self._t0) * 1e6), mavlink.MAV_FRAME_LOCAL_NED,
                                          mavlink.MAV_FRAME_BODY_FRD, *p, self._quat(r, pi, y), *vb, 0.0, 0.0,
                                          self._yaw_rate, cov, cov, 0, mavlink.MAV_ESTIMATOR_TYPE_VIO, 100))
-        elif msg_id == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU:  # specific force a - g in a yaw-only FRD body frame
-            a, y = self._plant.a, self._yaw
-            c, s_ = math.cos(y), math.sin(y)
-            send(M.highres_imu_encode(int((time.monotonic() - self._t0) * 1e6), c * a[0] + s_ * a[1],
-                                      -s_ * a[0] + c * a[1], a[2] - GRAVITY, 0.0, 0.0, self._yaw_rate,
-                                      0.0, 0.0, 0.0, 1013.25, 0.0, 0.0, 20.0, 0x3F, 0))
         elif msg_id == mavlink.MAVLINK_MSG_ID_ALTITUDE:
             p = self._est()[0]
             amsl = self._origin[2] - p[2]

@@ -239,7 +239,6 @@ MAV_RESULT_DENIED = 2
 MAV_RESULT_ACCEPTED = 0
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAVLINK_MSG_ID_GLOBAL_POSITION_INT = 33
-UNUSED_MSG_IDS = {"ATTITUDE": 30, "ATTITUDE_QUATERNION": 31, "HIGHRES_IMU": 105, "ODOMETRY": 331}  # common.xml
 TM_VEL_ACC = 0x0800  # set_position_velocity_acceleration_ned: only yaw rate ignored (position NaN)
 TM_VEL = 0x09C7  # set_velocity_ned: x, y, z, ax, ay, az and yaw rate ignored
 
@@ -322,34 +321,6 @@ def test_connect_asks_for_global_position_at_the_drivers_low_rate():
             assert asks and asks[-1].result == MAV_RESULT_ACCEPTED
             assert asks[-1].params[1] == pytest.approx(1e6 / GLOBAL_POSITION_HZ)  # us, not PX4's 50 Hz
             assert px4._intervals[MAVLINK_MSG_ID_GLOBAL_POSITION_INT] == pytest.approx(1.0 / GLOBAL_POSITION_HZ)
-
-    run(go())
-
-
-@needs_standin
-def test_connect_stops_the_streams_the_daemon_never_reads():
-    async def go():
-        async with connected_standin() as (v, px4):
-            for name, msg_id in UNUSED_MSG_IDS.items():
-                asks = [c for c in px4.commands if c.command == MAV_CMD_SET_MESSAGE_INTERVAL
-                        and int(c.params[0]) == msg_id]
-                assert asks and asks[-1].params[1] == -1 and asks[-1].result == MAV_RESULT_ACCEPTED, name
-                assert math.isinf(px4._intervals[msg_id]), name
-            # what the daemon reads goes on
-            assert math.isfinite(px4._intervals[32])  # LOCAL_POSITION_NED
-            assert all(math.isfinite(px4._intervals[m]) for m in (0, 1, 245))  # HEARTBEAT, SYS_STATUS, EXT_SYS_STATE
-
-    run(go())
-
-
-@needs_standin
-def test_quiet_streams_false_leaves_the_autopilots_rates():
-    async def go():
-        async with connected_standin({"quiet_streams": False}) as (v, px4):
-            asks = [c for c in px4.commands if c.command == MAV_CMD_SET_MESSAGE_INTERVAL
-                    and int(c.params[0]) in UNUSED_MSG_IDS.values()]
-            assert not asks
-            assert all(math.isfinite(px4._intervals[m]) for m in UNUSED_MSG_IDS.values())
 
     run(go())
 
