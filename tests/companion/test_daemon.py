@@ -88,11 +88,14 @@ def test_the_tick_compute_time_leaves_out_the_wait_for_the_neighbours_sample_k()
             d1 = f.daemons[1]
             d1.stats.compute.clear()
             d1.stats.gather.clear()
+            d1.stats.cpu.clear()
             await asyncio.sleep(2.0)
             waits, compute = np.array(d1.stats.gather), np.array(d1.stats.compute)
             # on virtual time the tick itself takes no time: all of it is the wait for agent 4's sample k
             assert len(waits) >= 30 and np.max(waits) == pytest.approx(0.006, abs=1e-3)
             assert np.max(compute) < 1e-3
+            cpu = np.array(d1.stats.cpu)  # real CPU time, per tick, without what the loop ran during the wait
+            assert len(cpu) == len(compute) and np.all(cpu >= 0) and np.median(cpu) < 0.05
             summary = d1.stats.summary()
             assert summary["gather_ms"]["p99"] == pytest.approx(6.0, abs=1.0) and summary["compute_ms"]["p99"] < 1.0
     run(go())
