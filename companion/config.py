@@ -503,6 +503,11 @@ class ControlConfig(Strict):
     i_max: NonNeg = Field(0.3, description="m/s: the most the integral term may add")
     kv: float = Field(0.0, ge=0, le=3, description="(R1) velocity gain: v_sp += kv (v_r(t + shift) - v) on the "
                                                     "measured velocity")
+    consensus: Literal["reference", "measured"] = Field(
+        "reference", description="reference mode: the own error the neighbours' errors are compared with in the "
+                                 "sum of (5): the reference's, r_i - h_i, or the vehicle's measured error against "
+                                 "its tracked point, as the neighbours' are (R5): a tracking error every vehicle "
+                                 "shares then cancels in the sum instead of moving every reference")
 
     def tracking(self):
         from .core.reference import Tracking

@@ -186,8 +186,12 @@ class FormationController:
                 eps_n.append(np.array([e.sample.p[:d] - hpj[m], e.sample.v[:d] - hvj[m]]))
                 a.append(e.a)
             nb_info.append(info)
+        eps_c = None
+        if reference and self.tracking.consensus == "measured":  # (R5): the own vehicle against its tracked point
+            tp, tv = self.tracked(kappa)
+            eps_c = np.array([p3[:d] - tp[self.slot], (v3[:d] if v_measured else r_v) - tv[self.slot]])
         u = agent_input(eps_i, ha[self.slot], np.array(eps_n).reshape(len(eps_n), 2, d), np.array(a),
-                        self.sc.gains)
+                        self.sc.gains, eps_c)
         self.last_u = u
         v_sp, a_sp = np.zeros(3), np.zeros(3)
         info = {"h": {"p": hp[self.slot], "v": hv[self.slot], "a": ha[self.slot]}, "slot": self.slot + 1,

@@ -620,7 +620,9 @@ def _simulate_realistic(sc: Scenario, steps: int, *, params: MultirotorParams | 
             own = np.stack([r_p - hs.hp[j], r_v - hs.hv[j]], axis=1)
         else:
             own = hist.current
-        u = protocol_input(own, hs.ha[j], hist.delayed(e), e.edge_i, e.a, sc.gains)
+        # (R5) consensus "measured": the sum compares with the own published error, as the neighbours' are
+        u = protocol_input(own, hs.ha[j], hist.delayed(e), e.edge_i, e.a, sc.gains,
+                           hist.current if use_ref and tr.consensus == "measured" else None)
         if limits is not None:
             u = _clamp_norm(u, limits[1])
         if record:

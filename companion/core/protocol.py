@@ -50,6 +50,7 @@ def protocol_input(
     edge_i: np.ndarray,
     a: np.ndarray,
     gains: Gains,
+    eps_c: np.ndarray | None = None,
 ) -> np.ndarray:
     """u_i(k) of protocol (5) for every agent, vectorised over agents and axes.
 
@@ -60,30 +61,38 @@ def protocol_input(
                     own sample.
     edge_i:         (E,) receiving agent of each edge (0-based into eps_i).
     a:              (E,) weights a_ij(k) > 0.
+    eps_c:          (N, 2, D) the own error the neighbours' are compared with in
+                    the sum, K2 sum_j a_ij (eps_j(k - tau_ij) - eps_c_i); None:
+                    eps_i, protocol (5) as written (control.consensus, (R5) of
+                    docs/control.md, passes the measured one in reference mode).
     Returns u:      (N, D).
     """
     eps_i = np.asarray(eps_i, dtype=float)
     n, _, d = eps_i.shape
     u = gains.k11 * eps_i[:, 0] + gains.k12 * eps_i[:, 1] + h_ia
     if len(edge_i):
-        diff = eps_j_delayed - eps_i[edge_i]  # (E, 2, D)
+        own = eps_i if eps_c is None else np.asarray(eps_c, dtype=float)
+        diff = eps_j_delayed - own[edge_i]  # (E, 2, D)
         w = np.asarray(a, dtype=float)[:, None] * (gains.k21 * diff[:, 0] + gains.k22 * diff[:, 1])  # (E, D)
         idx = (np.asarray(edge_i, dtype=np.int64)[:, None] * d + np.arange(d)).ravel()
         u = u + np.bincount(idx, weights=w.ravel(), minlength=n * d).reshape(n, d)
     return u
 
 
-def agent_input(eps_i: np.ndarray, h_ia: np.ndarray, eps_nbrs: np.ndarray, a: np.ndarray, gains: Gains) -> np.ndarray:
+def agent_input(eps_i: np.ndarray, h_ia: np.ndarray, eps_nbrs: np.ndarray, a: np.ndarray, gains: Gains,
+                eps_c: np.ndarray | None = None) -> np.ndarray:
     """u_i(k) of protocol (5) for one agent (the daemon's call).
 
     eps_i: (2, D); h_ia: (D,); eps_nbrs: (M, 2, D) eps_j(k - tau_ij) of the
-    M neighbours in use; a: (M,) their weights. Returns u_i: (D,).
+    M neighbours in use; a: (M,) their weights; eps_c: (2, D) the own error
+    of the neighbour sum (None: eps_i; see protocol_input). Returns u_i: (D,).
     """
     eps_nbrs = np.asarray(eps_nbrs, dtype=float).reshape(-1, *np.shape(eps_i))
     m = eps_nbrs.shape[0]
     return protocol_input(
         np.asarray(eps_i, dtype=float)[None], np.asarray(h_ia, dtype=float)[None], eps_nbrs,
         np.zeros(m, dtype=np.int64), np.asarray(a, dtype=float).reshape(m), gains,
+        None if eps_c is None else np.asarray(eps_c, dtype=float)[None],
     )[0]
 
 

@@ -83,6 +83,7 @@ class Tracking:
     anchor: float = 0.5   # m (and m/s), largest reference-vehicle gap (R3)
     i_max: float = 0.3    # m/s, the most the integral may add
     kv: float = 0.0       # velocity error -> velocity setpoint (damping from the measured velocity)
+    consensus: str = "reference"  # (R5): the own error in (5)'s neighbour sum: "reference" r_i - h_i, or "measured"
 
     @classmethod
     def for_vehicle(cls, vel_d_acc: float, attitude_time_constant: float, drag: float = 0.0, **kw) -> "Tracking":

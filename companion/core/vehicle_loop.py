@@ -208,7 +208,8 @@ class VehicleLoop:
                 own[:, 1] -= f.hv
         else:
             own = eps
-        coup = -cp.deg[:, None, None] * own
+        measured = self.mode == "reference" and tr.consensus == "measured"  # (R5)
+        coup = -cp.deg[:, None, None] * (eps if measured else own)
         for m, U in cp.ups:
             coup = coup + np.einsum("ij,jcb->icb", U, eps if m == 0 else buf[m - 1])
         u = k11 * own[:, 0] + k12 * own[:, 1] + k21 * coup[:, 0] + k22 * coup[:, 1]

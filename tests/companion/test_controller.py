@@ -198,3 +198,33 @@ def test_the_schedules_out_neighbours_are_the_agents_that_listen_to_this_one():
         assert c.schedule_in_neighbours() == [int(j) + 1 for j in np.nonzero(A[i])[0]]
     assert any(controller(cfg, i + 1).schedule_out_neighbours() != controller(cfg, i + 1).schedule_in_neighbours()
                for i in range(cfg.n))  # a directed schedule: the two differ somewhere
+
+
+def _with_neighbour_4(consensus: str, e: np.ndarray) -> np.ndarray:
+    """u of agent 1 (it hears agent 4) at its second formation sample, with its own vehicle and agent 4's
+    both off by the same position error ``e`` at that sample."""
+    from companion import wire
+    cfg = make_config()
+    cfg = cfg.model_copy(update={"control": cfg.control.model_copy(update={"mode": "reference",
+                                                                           "consensus": consensus})})
+    c = controller(cfg)
+    c.begin(0)
+    p = np.array([0.3, 0.1, 0.5])
+    c.formation_setpoint(0, p, np.zeros(3), now=0.0)
+    tp, _ = c.tracked(1)
+    x4 = tp[c.sigma[3]] + e
+    c.neighbours.accept(wire.State(sender=4, seq=1, send_time=0.05, k=1, meas_time=0.05, dim=2,
+                                   position=(float(x4[0]), float(x4[1]), 0.0), velocity=(0.0, 0.0, 0.0),
+                                   mode=wire.FlightMode.FORMATION), 0.05, 1)
+    _, info, edges = c.formation_setpoint(1, p + np.r_[e, 0.0], np.zeros(3), now=0.05)
+    assert [x.j for x in edges if x.used] == [4]
+    return np.asarray(info["u"])
+
+
+def test_consensus_measured_lets_a_tracking_error_that_both_share_cancel_in_the_neighbour_sum():
+    e = np.array([0.04, -0.03])
+    g = make_config().gains
+    measured = _with_neighbour_4("measured", e) - _with_neighbour_4("measured", np.zeros(2))
+    reference = _with_neighbour_4("reference", e) - _with_neighbour_4("reference", np.zeros(2))
+    assert np.allclose(measured, 0.0, atol=1e-12)
+    assert np.allclose(reference, g.k21 * e, atol=1e-12)  # a_14 = 1: (5) as written moves r_1 by K2 e

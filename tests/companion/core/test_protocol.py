@@ -269,3 +269,32 @@ def test_history_refuses_an_edge_older_than_it_keeps():
     edges = EdgeSet.from_adjacency(np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0, 4], [0, 0]]), tau_max=4)
     with pytest.raises(ValueError, match="tau = 4"):
         hist.delayed(edges)
+
+
+def test_a_measured_own_error_in_the_sum_cancels_an_error_every_agent_shares():
+    """(R5): K1 on eps_i, the neighbour sum against eps_c. A tracking error e that the agent and its
+    neighbours share moves u with eps_c = eps_i + e (it cancels in the sum) but not with eps_c = eps_i."""
+    g = Gains(-1.0, -1.5, 0.2, 0.4)
+    eps_r = np.array([[0.02, -0.01], [0.05, 0.0]])  # the reference's error r_i - h_i
+    nbrs = np.array([[[0.03, 0.01], [0.04, -0.02]], [[-0.01, 0.02], [0.06, 0.01]]])
+    a = np.array([1.0, 0.5])
+    e = np.array([[0.04, -0.03], [0.02, 0.05]])  # every vehicle off its point by the same e
+    base = agent_input(eps_r, np.zeros(2), nbrs, a, g, eps_c=eps_r + 0.0)
+    shared = agent_input(eps_r, np.zeros(2), nbrs + e, a, g, eps_c=eps_r + e)
+    np.testing.assert_allclose(shared, base, rtol=0, atol=1e-15)
+    # as written, (5) compares with the reference's error: the shared e moves u by K2 e per unit weight
+    as_written = agent_input(eps_r, np.zeros(2), nbrs + e, a, g)
+    np.testing.assert_allclose(as_written - base, a.sum() * (g.k21 * e[0] + g.k22 * e[1]), rtol=0, atol=1e-15)
+
+
+@FAST
+@given(protocol_case())
+def test_eps_c_none_is_protocol_5_as_written(c):
+    k = c["k"]
+    eps_hist = c["x"] - c["h"][: k + 1]
+    edges = EdgeSet.from_adjacency(c["A"], c["tau"], tau_max=4)
+    delayed = _delayed_from_histories(eps_hist, edges, k)
+    h_ia = _h_ia(c["h"], k, c["T"])
+    np.testing.assert_array_equal(
+        protocol_input(eps_hist[k], h_ia, delayed, edges.edge_i, edges.a, c["gains"]),
+        protocol_input(eps_hist[k], h_ia, delayed, edges.edge_i, edges.a, c["gains"], eps_hist[k]))

@@ -44,6 +44,7 @@ def _loop(sc, params, mode, tracking=None):
 @pytest.mark.parametrize("mode,tracking", [
     ("direct", None),
     ("reference", Tracking(kp=1.5, ki=0.3, lead=0.1, shift=0.2, **NO_R3)),
+    ("reference", Tracking(kp=1.5, ki=0.3, lead=0.1, shift=0.2, kv=1.0, consensus="measured", **NO_R3)),
 ])
 def test_linear_loop_reproduces_the_realistic_simulation_while_no_limit_is_active(paper, mode, tracking):
     sc = _slow_circle(dataclasses.replace(paper, gains=Gains(-1.0, -1.5, 0.2, 0.4)))
