@@ -67,7 +67,7 @@ control:                 # protocol (5) on an internal reference the vehicle tra
   kp: 1.5                # SITL w = 0.5: Df 0.151, 0.156 (kp 1.0: 0.160-0.187); kp 2.0 with kv 1.0 no better. ki 0.3 wound up in the entry, ki 0.5 with i_max 0.06: 0.200
   ki: 0.0
   kv: 1.0                # velocity damping on the mocap velocity: SITL w = 0.5 Df 0.106-0.123 (kv 0: 0.147-0.157; 1.5: 0.095-0.111), w = 1 0.135-0.143 (1.5 on a starved host: 0.28-1.06)
-  consensus: measured    # (R5): (5)'s neighbour sum against the vehicle's own measured error, so a tracking error all share cancels; SITL w = 0.5 Df 0.095-0.111, mean 0.101 (6 runs; reference: 0.103-0.117, mean 0.110, 5 runs in turn); w = 1 0.123 (0.127)
+  consensus: measured    # (R5): (5)'s neighbour sum against the vehicle's own measured error, so a tracking error all share cancels; SITL w = 0.5 Df 0.095-0.111, mean 0.101 (8 runs; reference: 0.103-0.117, mean 0.110, 7 runs in turn); w = 1 0.123 (0.127)
   ff: 1.2
   jerk: 0.15
   drag: 1.0              # 1/s: SIH's airframe drag, SIH_KDV / SIH_MASS = 1.0 N/(m/s) / 1 kg, paid as feed-forward
