@@ -134,8 +134,7 @@ def main() -> None:
     print(f"{'agent':>5} {'jitter p50/p99/max ms':>24} {'compute p50/p99 ms':>19} {'latency p50/p99 ms':>19}"
           f" {'gather wait p50/p99 ms':>23} {'CPU %':>6} {'RSS MB':>7}")
     for i, r in rows.items():
-        j, c, lat = r["jitter_ms"], r["compute_ms"], r["mocap_to_setpoint_ms"]
-        g = r.get("gather_ms") or {"p50": float("nan"), "p99": float("nan")}
+        j, c, lat, g = r["jitter_ms"], r["compute_ms"], r["mocap_to_setpoint_ms"], r["gather_ms"]
         print(f"{i:>5} {j['p50']:>8.3f}/{j['p99']:.3f}/{j['max']:.2f} {c['p50']:>10.3f}/{c['p99']:.3f}"
               f" {lat['p50']:>10.3f}/{lat['p99']:.3f} {g['p50']:>14.3f}/{g['p99']:.3f}"
               f" {r['cpu_percent']:>6.2f} {r['rss_mb']:>7.1f}")

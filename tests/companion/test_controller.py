@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from companion import wire
 from companion.controller import HEIGHT_P, BadAssignment, FormationController
 from companion.core.formation import FormationSequence, sample
 from companion.core.protocol import agent_input
@@ -203,7 +204,6 @@ def test_the_schedules_out_neighbours_are_the_agents_that_listen_to_this_one():
 def _with_neighbour_4(consensus: str, e: np.ndarray) -> np.ndarray:
     """u of agent 1 (it hears agent 4) at its second formation sample, with its own vehicle and agent 4's
     both off by the same position error ``e`` at that sample."""
-    from companion import wire
     cfg = make_config()
     cfg = cfg.model_copy(update={"control": cfg.control.model_copy(update={"mode": "reference",
                                                                            "consensus": consensus})})
