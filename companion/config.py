@@ -371,9 +371,11 @@ class VehicleConfig(Strict):
     hold_kv: NonNeg = Field(0.0, description="the hover's velocity damping: v_sp -= hold_kv v, on the mocap "
                                              "velocity (control.kv is the formation's)")
     velocity_bias_tau: NonNeg = Field(
-        0.1, description="s: low-pass of the velocity-bias correction (with mocap.velocity_source estimator, every "
-                         "velocity setpoint adds the low-passed autopilot velocity estimate minus the mocap's, "
-                         "at most 0.3 m/s); 0 turns it off, for an autopilot that fuses the mocap velocity")
+        0.01, description="s: low-pass of the velocity-bias correction (with mocap.velocity_source estimator, every "
+                          "velocity setpoint adds the low-passed autopilot velocity estimate minus the mocap's, "
+                          "at most 0.3 m/s); 0 turns it off, for an autopilot that fuses the mocap velocity. "
+                          "Short, because the error it removes changes within a second (SITL: 0.3-1.2 Hz; "
+                          "0.1 s left Df 0.097-0.104 at w = 0.5, 0.01 s 0.088-0.091)")
     yaw_deg: Finite = 0.0
     connect_timeout: Positive = 30.0
     offboard_retries: Annotated[int, Field(ge=0, le=20)] = 3

@@ -61,13 +61,14 @@ vehicle:
   hold_kp: 2.5            # 1.5 wandered 0.04-0.09 m rms in SITL hover; 2.5: 0.026-0.051 (smoothed truth, 2 runs)
   hold_ki: 0.3
   hold_kv: 1.0            # velocity damping on the mocap velocity: SITL hover 0.019-0.033 m rms (0.030-0.052 without)
+  velocity_bias_tau: 0.01 # s (the default): PX4's velocity-estimate error, removed within 10 ms; SITL w = 0.5 Df 0.088-0.091 (0.1 s: 0.097-0.104), w = 1 0.099-0.106
 
 control:                 # protocol (5) on an internal reference the vehicle tracks (docs/control.md)
   mode: reference
   kp: 1.5                # SITL w = 0.5: Df 0.151, 0.156 (kp 1.0: 0.160-0.187); kp 2.0 with kv 1.0 no better. ki 0.3 wound up in the entry, ki 0.5 with i_max 0.06: 0.200
   ki: 0.0
   kv: 1.0                # velocity damping on the mocap velocity: SITL w = 0.5 Df 0.106-0.123 (kv 0: 0.147-0.157; 1.5: 0.095-0.111), w = 1 0.135-0.143 (1.5 on a starved host: 0.28-1.06)
-  consensus: measured    # (R5): (5)'s neighbour sum against the vehicle's own measured error, so a tracking error all share cancels; SITL w = 0.5 Df 0.095-0.111, mean 0.101 (8 runs; reference: 0.103-0.117, mean 0.110, 7 runs in turn); w = 1 0.123 (0.127)
+  consensus: measured    # (R5): (5)'s neighbour sum against the vehicle's own measured error, so a tracking error all share cancels; SITL (velocity_bias_tau 0.1) w = 0.5 Df 0.095-0.111, mean 0.101 (8 runs; reference: 0.103-0.117, mean 0.110, 7 runs in turn); w = 1 0.123 (0.127)
   ff: 1.2
   jerk: 0.15
   drag: 1.0              # 1/s: SIH's airframe drag, SIH_KDV / SIH_MASS = 1.0 N/(m/s) / 1 kg, paid as feed-forward
