@@ -170,6 +170,11 @@ def cmd_paper_flights(args) -> int:
     return 0 if ok else 1
 
 
+def _p99s(timing: dict, key: str) -> str:
+    """Each daemon's p99 of ``key`` (ms) from its exit line, joined; "" when none reported it."""
+    return ", ".join(f"{v:.1f}" for t in timing.values() if (v := t.get(key, {}).get("p99")) is not None)
+
+
 def cmd_sitl(args) -> int:
     from . import sitl
 
@@ -209,18 +214,15 @@ def cmd_sitl(args) -> int:
         results.append(s)
         df = s.get("Df", {})
         wander = s.get("hover_wander_rms_m", {})
-        compute = {j: t.get("compute_ms", {}).get("p99") for j, t in s.get("timing", {}).items()}
-        waits = {j: t.get("gather_ms", {}).get("p99") for j, t in s.get("timing", {}).items()}
-        cpus = {j: t.get("compute_cpu_ms", {}).get("p99") for j, t in s.get("timing", {}).items()}
+        timing = s.get("timing", {})
+        waits = _p99s(timing, "gather_ms")
         print(f"run {r + 1}: {'ok' if s['ok'] else 'FAILED'}"
               + (f" ({s['error']})" if s.get("error") else "")
               + f"; hover wander rms {', '.join(f'{w:.3f}' for w in wander.values())} m"
               + (f"; Df t={df['from_s']:g}-{df['to_s']:.0f} s mean {df['mean']:.3f} max {df['max']:.3f}"
                  f" (relative mean {df['relative_mean']:.3f})" if df else "")
-              + f"; tick compute p99 {', '.join(f'{c:.1f}' for c in compute.values() if c is not None)} ms"
-              + (f" (its CPU p99 {', '.join(f'{c:.1f}' for c in cpus.values() if c is not None)} ms;"
-                 f" gather wait p99 {', '.join(f'{w:.1f}' for w in waits.values() if w is not None)} ms)"
-                 if any(w is not None for w in waits.values()) else "")
+              + f"; tick compute p99 {_p99s(timing, 'compute_ms')} ms"
+              + (f" (its CPU p99 {_p99s(timing, 'compute_cpu_ms')} ms; gather wait p99 {waits} ms)" if waits else "")
               + (f"; failsafes {s['failsafes']}" if s.get("failsafes") else "")
               + f"; {out / 'summary.json'}")
     return 0 if all(s["ok"] for s in results) else 1
