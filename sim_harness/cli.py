@@ -221,6 +221,8 @@ def cmd_sitl(args) -> int:
               + f"; hover wander rms {', '.join(f'{w:.3f}' for w in wander.values())} m"
               + (f"; Df t={df['from_s']:g}-{df['to_s']:.0f} s mean {df['mean']:.3f} max {df['max']:.3f}"
                  f" (relative mean {df['relative_mean']:.3f})" if df else "")
+              + (f"; the hover's floor for it mean {fl['mean']:.3f} max {fl['max']:.3f}"
+                 if (fl := s.get("Df_hover")) else "")
               + f"; tick compute p99 {_p99s(timing, 'compute_ms')} ms"
               + (f" (its CPU p99 {_p99s(timing, 'compute_cpu_ms')} ms; gather wait p99 {waits} ms)" if waits else "")
               + (f"; failsafes {s['failsafes']}" if s.get("failsafes") else "")

@@ -21,6 +21,8 @@ it hears on the mocap keys:
   epoch);
 * Df(t) = ||x(t) - h(t)|| over all agents (positions and velocities, eq. (20)),
   and the relative error with the mean offset removed, from the truth;
+* the hover's floor for Df: the same sum while the agents hover before the
+  epoch, each about its own mean point (what the vehicles do holding still);
 * each daemon's tick compute time (p50/p99; without its wait for the
   neighbours' sample k, which is the gather wait beside it) and missed deadlines from its exit
   line, and every transition from its log.
@@ -251,6 +253,24 @@ def truth_on_grid(truth: Truth, ids: list[int], grid: np.ndarray, span: int = 2)
     return P, V
 
 
+def hover_floor(cfg: SwarmConfig, truth: Truth, t0: float, t1: float) -> dict:
+    """The hover's floor for Df (20): the same sum over the agents while they hold still over [t0, t1],
+    each against its own mean point and zero velocity, on the control grid. Df in formation cannot be
+    expected to beat what the same vehicles do hovering (docs/sitl_history.md). {"mean", "max"}; NaN
+    without enough truth."""
+    d = cfg.axes
+    grid = np.arange(t0, t1, cfg.T)
+    P, V = truth_on_grid(truth, [a.id for a in cfg.agents], grid)
+    if np.isfinite(P).sum() < 10 * len(cfg.agents):
+        return {"mean": math.nan, "max": math.nan}
+    ep = P[:, :, :d] - np.nanmean(P[:, :, :d], axis=1, keepdims=True)
+    floor = np.sqrt(np.sum(ep ** 2, axis=(0, 2)) + np.sum(V[:, :, :d] ** 2, axis=(0, 2)))
+    ok = np.isfinite(floor)  # the grid's ends have no central difference
+    if ok.sum() < 10:
+        return {"mean": math.nan, "max": math.nan}
+    return {"mean": float(np.mean(floor[ok])), "max": float(np.max(floor[ok]))}
+
+
 def formation_errors(cfg: SwarmConfig, truth: Truth, epoch: float, t_end: float, slots: list[int]):
     """Df(t) from the truth on the control grid t = epoch + kappa T: absolute (eq. (20)) and relative
     (the mean offset removed: what k11 = 0 converges to). ``slots[m]``: agent m's formation slot."""
@@ -402,6 +422,8 @@ def score(cfg: SwarmConfig, truth: Truth, tl: dict, slots: list[int], hover: flo
         # the daemons stream their own hover setpoints in OFFBOARD from START to the epoch; skip the
         # first 2 s (the switch into OFFBOARD)
         out["hover_wander_rms_m"][j] = hover_wander(t, p, epoch - hover + 2.0, epoch - 0.1)
+    out["Df_hover"] = {"from_s": 2.0 - hover, "to_s": -0.1,
+                       **hover_floor(cfg, truth, epoch - hover + 2.0, epoch - 0.1)}
     t_end = tl.get("t_land", epoch)
     tk, df, dfr, P, hp = formation_errors(cfg, truth, epoch, t_end, slots)
     m = tk >= df_from

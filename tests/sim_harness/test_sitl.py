@@ -108,6 +108,39 @@ def test_hover_wander_is_the_rms_distance_from_the_mean():
     assert math.isnan(sitl.hover_wander(t, p, 20.0, 30.0))
 
 
+def _hovering_truth(cfg, t0, seconds, wobble):
+    """Each agent still at its own point; agent 1 wobbles along x by ``wobble`` m at 0.5 Hz."""
+    truth = sitl.Truth(cfg)
+    t = t0 + np.arange(0.0, seconds, 0.02)
+    for m, a in enumerate(cfg.agents):
+        x = 2.0 * m + (wobble * np.sin(np.pi * (t - t0)) if m == 0 else 0.0)
+        truth.samples[a.id].extend(zip(t, x + 0 * t, 0 * t - 1.0, 0 * t + 1.2))
+    return truth
+
+
+def test_the_hover_floor_of_still_agents_is_zero():
+    cfg = load_config(SITL_EXAMPLE)
+    floor = sitl.hover_floor(cfg, _hovering_truth(cfg, 500.0, 8.0, 0.0), 500.0, 508.0)
+    assert floor["max"] < 1e-9
+
+
+def test_the_hover_floor_sums_position_about_the_mean_and_velocity_of_a_wobbling_agent():
+    cfg = load_config(SITL_EXAMPLE)
+    a, w = 0.05, np.pi  # x = a sin(w t): position rms a / sqrt 2, velocity a w cos(w t)
+    floor = sitl.hover_floor(cfg, _hovering_truth(cfg, 500.0, 8.0, a), 500.0, 508.0)
+    # sqrt(a^2 sin^2 + a^2 w^2 cos^2) peaks at a w (velocity by central differences: ~0.4 % low)
+    assert floor["max"] == pytest.approx(a * w, rel=0.02)
+    t = np.arange(0.0, 8.0, cfg.T)
+    expected_mean = np.mean(np.sqrt((a * np.sin(w * t)) ** 2 + (a * w * np.cos(w * t)) ** 2))
+    assert floor["mean"] == pytest.approx(expected_mean, rel=0.03)
+
+
+def test_the_hover_floor_without_truth_is_nan():
+    cfg = load_config(SITL_EXAMPLE)
+    floor = sitl.hover_floor(cfg, sitl.Truth(cfg), 500.0, 508.0)
+    assert math.isnan(floor["mean"]) and math.isnan(floor["max"])
+
+
 def test_formation_errors_of_a_truth_that_flies_h_exactly_are_zero():
     cfg = load_config(SITL_EXAMPLE)
     truth = sitl.Truth(cfg)
@@ -157,6 +190,7 @@ def test_four_sih_instances_fly_the_mocap_path_mission(tmp_path):
     # what stock SIH gave in 5 runs (README, 2026-12-21): hover 0.029-0.045 m rms, Df mean 0.225-0.266, max
     # 0.35-0.61; the bounds leave room for a machine whose hypervisor takes a third of it (README: Df 0.6-0.7)
     assert all(w < 0.10 for w in s["hover_wander_rms_m"].values()), s["hover_wander_rms_m"]
+    assert math.isfinite(s["Df_hover"]["mean"]) and s["Df_hover"]["max"] >= s["Df_hover"]["mean"], s["Df_hover"]
     assert np.median(list(s["hover_wander_rms_m"].values())) < 0.06, s["hover_wander_rms_m"]
     assert s["Df"]["mean"] < 0.8 and s["Df"]["max"] < 2.5, s["Df"]
     # the truth kept coming at the bridge's rate through take-off, hover, 40 s of formation and landing (> 60 s)
