@@ -180,6 +180,8 @@ def cmd_sitl(args) -> int:
 
     try:
         cfg = load_config(args.config)
+        for overlay in args.overlay:
+            cfg = sitl.apply_overlay(cfg, overlay)
         build_dir = sitl.px4_build(args.px4)
     except ConfigError as exc:
         print(f"sim-harness: error: {exc.first()}", file=sys.stderr)
@@ -227,6 +229,13 @@ def cmd_sitl(args) -> int:
               + (f" (its CPU p99 {_p99s(timing, 'compute_cpu_ms')} ms; gather wait p99 {waits} ms)" if waits else "")
               + (f"; failsafes {s['failsafes']}" if s.get("failsafes") else "")
               + f"; {out / 'summary.json'}")
+        fl = s.get("flight", {})
+        if "Df_mean" in fl:
+            below = fl["Df_below_0.4_from_s"]
+            print(f"  the records, last {fl['window_s']:g} s of formation: Df mean {fl['Df_mean']:.3f} max "
+                  f"{fl['Df_max']:.3f}, under 0.4 from {'never' if below is None else f'{below:g} s'}; agent 1's "
+                  f"velocity amplitude {fl['velocity_amplitude_agent1']:.3f} m/s, input amplitude "
+                  f"{fl['input_amplitude_agent1']:.3f} m/s^2")
     return 0 if all(s["ok"] for s in results) else 1
 
 
@@ -317,6 +326,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run the daemons at SCHED_FIFO priority PRIO (default 10), as companion@.service does "
                          "(needs root or CAP_SYS_NICE)")
     st.add_argument("--px4", metavar="DIR", help="the PX4 build directory (default: $PX4_SITL)")
+    st.add_argument("--overlay", action="append", default=[], metavar="FILE",
+                    help="config sections laid over --config's, e.g. a vehicle's settings "
+                         "(examples/overlays/sih.yaml: SIH's drag and the SITL example's tracking) (repeatable)")
     st.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="a PX4 parameter for every instance, over the harness's mocap set (repeatable)")
     st.add_argument("--no-figures", action="store_true")

@@ -49,7 +49,7 @@ import numpy as np
 import yaml
 
 from companion import keys, wire
-from companion.config import SwarmConfig
+from companion.config import ConfigError, SwarmConfig, parse_config
 from companion.core.formation import sample
 from companion.scenario import build
 
@@ -167,6 +167,37 @@ class Px4Instance:
         for f in self._logs:
             f.close()
         self._logs.clear()
+
+
+def _merged(base: dict, over: dict) -> dict:
+    """``over`` on ``base``: a mapping goes into the mapping it meets, anything else replaces."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merged(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def apply_overlay(cfg: SwarmConfig, path: str | os.PathLike) -> SwarmConfig:
+    """``cfg`` with the sections of the YAML file ``path`` laid over it (``sim-harness sitl --overlay``:
+    a vehicle's settings, such as SIH's drag, for a config written for another vehicle), validated as
+    a whole. ConfigError naming the file and what is wrong."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError([f"{path}: no such file"]) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError([f"{path}: cannot read: {exc}"]) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        raise ConfigError([f"{path}{f':{mark.line + 1}' if mark is not None else ''}: not valid YAML: "
+                           f"{getattr(exc, 'problem', None) or exc}"]) from None
+    if data is None:
+        return cfg
+    if not isinstance(data, dict):
+        raise ConfigError([f"{path}: an overlay is a mapping of config sections, got {type(data).__name__}"])
+    return parse_config(_merged(cfg.model_dump(mode="json", exclude_none=True), data),
+                        f"{path.name} over the config")
 
 
 def derive_sitl_config(cfg: SwarmConfig, out: Path, port: int, origin, tls: bool = True) -> dict:
@@ -439,6 +470,21 @@ def score(cfg: SwarmConfig, truth: Truth, tl: dict, slots: list[int], hover: flo
     return out
 
 
+def record_numbers(record_dir: Path, cfg: SwarmConfig) -> dict:
+    """What the daemons' flight records show over the formation's last 10 s, as `sim-harness
+    paper-flights` reports it next to the paper's Section 5 (Df from the mocap states, when it fell
+    under 0.4, agent 1's velocity and input amplitudes, the delays each edge used); {"error": ...}
+    when the records hold no formation."""
+    from companion.record import RecordError, read_record
+
+    from .paper_flights import flight_numbers
+
+    try:
+        return flight_numbers([read_record(p) for p in sorted(Path(record_dir).glob("*.mcap"))], cfg)
+    except (ValueError, RecordError, OSError) as exc:
+        return {"error": str(exc)}
+
+
 def figures(cfg: SwarmConfig, result: dict, out: Path) -> list[Path]:
     import matplotlib
 
@@ -524,6 +570,7 @@ def run(cfg: SwarmConfig, out: Path, duration: float, *, px4: str | None = None,
                                         land_at=tl.get("t_land"))
     summary["ok"] = summary["ok"] and not summary["failsafes"] and all(
         c == 0 for c in summary.get("exit_codes", {}).values())
+    summary["flight"] = record_numbers(out / "records", cfg)
     write_truth_csv(truth, out / "truth.csv")
     if make_figures and series is not None:
         summary["figures"] = [p.name for p in figures(cfg, {"_series": series}, out / "figures")]

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.config import load_config
+from companion.config import ConfigError, load_config
 from sim_harness import sitl
 from sim_harness.cli import main as harness_main
 
@@ -163,6 +163,55 @@ def test_formation_errors_of_a_truth_that_flies_h_exactly_are_zero():
     assert np.nanmin(df2[inner]) > 1.0
 
 
+SIH_OVERLAY = ROOT / "examples" / "overlays" / "sih.yaml"
+PAPER_EXPERIMENT1 = ROOT / "examples" / "paper_experiment1.yaml"
+
+
+def test_an_overlay_goes_into_the_sections_it_names_and_leaves_the_rest(tmp_path):
+    cfg = load_config(PAPER_EXPERIMENT1)
+    over = tmp_path / "o.yaml"
+    over.write_text("control: {drag: 0.7}\nmocap: {bridge: {rate_hz: 40}}\n")
+    out = sitl.apply_overlay(cfg, over)
+    assert out.control.drag == 0.7
+    assert out.control.mode == cfg.control.mode and out.control.kp == cfg.control.kp  # the rest of control kept
+    assert out.mocap.bridge.rate_hz == 40 and out.mocap.rate_hz == cfg.mocap.rate_hz
+    assert out.gains == cfg.gains and out.agents == cfg.agents
+
+
+def test_the_sih_overlay_is_the_sitl_examples_own_settings():
+    """examples/overlays/sih.yaml must not drift from examples/sitl4_mocap.yaml, where its numbers come from."""
+    cfg = load_config(SITL_EXAMPLE)
+    assert sitl.apply_overlay(cfg, SIH_OVERLAY).model_dump() == cfg.model_dump()
+    paper = sitl.apply_overlay(load_config(PAPER_EXPERIMENT1), SIH_OVERLAY)
+    assert (paper.control, paper.mocap.velocity_fit) == (cfg.control, cfg.mocap.velocity_fit)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("control: {drag: -1}\n", r"o\.yaml over the config: control\.drag"),
+    ("control: {dragg: 1}\n", r"control\.dragg"),
+    ("- control\n", r"o\.yaml: an overlay is a mapping of config sections, got list"),
+    ("control: [\n", r"o\.yaml:\d+: not valid YAML"),
+])
+def test_a_bad_overlay_is_an_error_naming_the_file_and_the_key(tmp_path, text, message):
+    over = tmp_path / "o.yaml"
+    over.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        sitl.apply_overlay(load_config(PAPER_EXPERIMENT1), over)
+
+
+def test_sitl_refuses_a_missing_overlay_before_it_looks_for_px4(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("PX4_SITL", raising=False)
+    assert harness_main(["sitl", "--config", str(PAPER_EXPERIMENT1), "--overlay", str(tmp_path / "none.yaml"),
+                         "--out", str(tmp_path / "o")]) == 2
+    assert "none.yaml: no such file" in capsys.readouterr().err
+
+
+def test_record_numbers_without_a_formation_in_the_records_is_an_error_entry(tmp_path):
+    (tmp_path / "broken.mcap").write_bytes(b"not an mcap file")
+    out = sitl.record_numbers(tmp_path, load_config(SITL_EXAMPLE))
+    assert set(out) == {"error"} and out["error"]
+
+
 def test_daemon_log_facts_reads_transitions_and_the_exit_line(tmp_path):
     log = tmp_path / "agent1.log"
     log.write_text("2026 INFO companion[1]: transition: BOOT -> CONNECTED: VehicleConnected in BOOT\n"
@@ -191,6 +240,7 @@ def test_four_sih_instances_fly_the_mocap_path_mission(tmp_path):
     # 0.35-0.61; the bounds leave room for a machine whose hypervisor takes a third of it (README: Df 0.6-0.7)
     assert all(w < 0.10 for w in s["hover_wander_rms_m"].values()), s["hover_wander_rms_m"]
     assert math.isfinite(s["Df_hover"]["mean"]) and s["Df_hover"]["max"] >= s["Df_hover"]["mean"], s["Df_hover"]
+    assert s["flight"]["Df_mean"] < 0.5 and s["flight"]["velocity_amplitude_agent1"] > 0.3, s["flight"]
     assert np.median(list(s["hover_wander_rms_m"].values())) < 0.06, s["hover_wander_rms_m"]
     assert s["Df"]["mean"] < 0.8 and s["Df"]["max"] < 2.5, s["Df"]
     # the truth kept coming at the bridge's rate through take-off, hover, 40 s of formation and landing (> 60 s)
