@@ -816,17 +816,21 @@ def parse_config(data: Any, source: str = "<config>", lines: _Lines | None = Non
     return cfg
 
 
-def load_config(path: str | Path) -> SwarmConfig:
-    """Read and validate a swarm.yaml; raises ConfigError naming what is wrong."""
+def read_text(path: str | Path) -> str:
+    """A config file's text; ConfigError naming the file when it is missing or unreadable."""
     path = Path(path)
-    name = path.name
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError([f"{path}: no such file"]) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError([f"{path}: cannot read: {exc}"]) from None
-    cfg = parse_config_text(text, name)
+
+
+def load_config(path: str | Path) -> SwarmConfig:
+    """Read and validate a swarm.yaml; raises ConfigError naming what is wrong."""
+    path = Path(path)
+    cfg = parse_config_text(read_text(path), path.name)
     keys = Path(cfg.security.keys)
     if not keys.is_absolute():  # relative to the config file, wherever the process runs
         cfg = cfg.model_copy(update={"security": cfg.security.model_copy(
@@ -834,15 +838,20 @@ def load_config(path: str | Path) -> SwarmConfig:
     return cfg
 
 
-def parse_config_text(text: str, source: str = "<config>") -> SwarmConfig:
+def yaml_data(text: str, source: str = "<config>") -> tuple[Any, yaml.Node | None]:
+    """The loaded YAML and its node tree (for line numbers); ConfigError with the line when it is not YAML."""
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
+        return yaml.safe_load(text), node
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f":{mark.line + 1}" if mark is not None else ""
         problem = getattr(exc, "problem", None) or str(exc)
         raise ConfigError([f"{source}{where}: not valid YAML: {problem}"]) from None
+
+
+def parse_config_text(text: str, source: str = "<config>") -> SwarmConfig:
+    data, node = yaml_data(text, source)
     return parse_config(data, source, _Lines(node))
 
 

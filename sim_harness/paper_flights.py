@@ -97,6 +97,16 @@ def flight_numbers(records: Sequence[Record], cfg: SwarmConfig, last: float = LA
     return out
 
 
+def record_numbers(record_dir: Path, cfg: SwarmConfig) -> dict:
+    """flight_numbers of the flight records in ``record_dir`` (Df from the mocap states, when it fell
+    under 0.4, agent 1's velocity and input amplitudes, the delays each edge used); {"error": ...}
+    when they hold no formation or cannot be read."""
+    try:
+        return flight_numbers([read_record(p) for p in sorted(Path(record_dir).glob("*.mcap"))], cfg)
+    except (ValueError, OSError) as exc:  # RecordError is a ValueError
+        return {"error": str(exc)}
+
+
 def fly(cfg: SwarmConfig, out: Path, duration: float, *, figures: bool = False) -> dict:
     """One flight in the swarm harness and its numbers (``ok``: no failsafe, every daemon exited 0). A mission
     that times out (a daemon failed safe, so the swarm never reached the next mode) is a failed flight with
@@ -116,12 +126,12 @@ def fly(cfg: SwarmConfig, out: Path, duration: float, *, figures: bool = False) 
     res["ok"] = error is None and all(c == 0 for c in info["exit_codes"].values()) and not info["failsafes"]
     if error is not None:
         res["error"] = error
-    records = [read_record(p) for p in sorted((out / "records").glob("*.mcap"))]
-    try:
-        res.update(flight_numbers(records, cfg))
-    except ValueError as exc:
+    numbers = record_numbers(out / "records", cfg)
+    if "error" in numbers:
         res["ok"] = False
-        res["error"] = str(exc) if error is None else f"{error}; {exc}"
+        res["error"] = numbers["error"] if error is None else f"{error}; {numbers['error']}"
+    else:
+        res.update(numbers)
     return res
 
 

@@ -49,10 +49,11 @@ import numpy as np
 import yaml
 
 from companion import keys, wire
-from companion.config import ConfigError, SwarmConfig, parse_config
+from companion.config import ConfigError, SwarmConfig, parse_config, read_text, yaml_data
 from companion.core.formation import sample
 from companion.scenario import build
 
+from .paper_flights import record_numbers
 from .swarm import Swarm, daemon_log_facts, failsafes_of, harness_transport, in_mode
 
 AIRFRAME = "10040"  # sihsim_quadx
@@ -182,16 +183,7 @@ def apply_overlay(cfg: SwarmConfig, path: str | os.PathLike) -> SwarmConfig:
     a vehicle's settings, such as SIH's drag, for a config written for another vehicle), validated as
     a whole. ConfigError naming the file and what is wrong."""
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError([f"{path}: no such file"]) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError([f"{path}: cannot read: {exc}"]) from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        raise ConfigError([f"{path}{f':{mark.line + 1}' if mark is not None else ''}: not valid YAML: "
-                           f"{getattr(exc, 'problem', None) or exc}"]) from None
+    data, _ = yaml_data(read_text(path), str(path))
     if data is None:
         return cfg
     if not isinstance(data, dict):
@@ -448,13 +440,13 @@ def score(cfg: SwarmConfig, truth: Truth, tl: dict, slots: list[int], hover: flo
     out: dict = {"hover_wander_rms_m": {}, "samples": {j: len(truth.samples[j]) for j in ids}}
     if epoch is None:
         return out
+    # the daemons stream their own hover setpoints in OFFBOARD from START to the epoch; skip the
+    # first 2 s (the switch into OFFBOARD)
+    h0, h1 = 2.0 - hover, -0.1
     for j in ids:
         t, p = truth.arrays(j)
-        # the daemons stream their own hover setpoints in OFFBOARD from START to the epoch; skip the
-        # first 2 s (the switch into OFFBOARD)
-        out["hover_wander_rms_m"][j] = hover_wander(t, p, epoch - hover + 2.0, epoch - 0.1)
-    out["Df_hover"] = {"from_s": 2.0 - hover, "to_s": -0.1,
-                       **hover_floor(cfg, truth, epoch - hover + 2.0, epoch - 0.1)}
+        out["hover_wander_rms_m"][j] = hover_wander(t, p, epoch + h0, epoch + h1)
+    out["Df_hover"] = {"from_s": h0, "to_s": h1, **hover_floor(cfg, truth, epoch + h0, epoch + h1)}
     t_end = tl.get("t_land", epoch)
     tk, df, dfr, P, hp = formation_errors(cfg, truth, epoch, t_end, slots)
     m = tk >= df_from
@@ -468,21 +460,6 @@ def score(cfg: SwarmConfig, truth: Truth, tl: dict, slots: list[int], hover: flo
                                for mm, j in enumerate(ids)} if m.any() else {}
     out["_series"] = (tk, df, dfr, P, hp)
     return out
-
-
-def record_numbers(record_dir: Path, cfg: SwarmConfig) -> dict:
-    """What the daemons' flight records show over the formation's last 10 s, as `sim-harness
-    paper-flights` reports it next to the paper's Section 5 (Df from the mocap states, when it fell
-    under 0.4, agent 1's velocity and input amplitudes, the delays each edge used); {"error": ...}
-    when the records hold no formation."""
-    from companion.record import RecordError, read_record
-
-    from .paper_flights import flight_numbers
-
-    try:
-        return flight_numbers([read_record(p) for p in sorted(Path(record_dir).glob("*.mcap"))], cfg)
-    except (ValueError, RecordError, OSError) as exc:
-        return {"error": str(exc)}
 
 
 def figures(cfg: SwarmConfig, result: dict, out: Path) -> list[Path]:
@@ -570,7 +547,7 @@ def run(cfg: SwarmConfig, out: Path, duration: float, *, px4: str | None = None,
                                         land_at=tl.get("t_land"))
     summary["ok"] = summary["ok"] and not summary["failsafes"] and all(
         c == 0 for c in summary.get("exit_codes", {}).values())
-    summary["flight"] = record_numbers(out / "records", cfg)
+    summary["flight"] = record_numbers(out / "records", cfg)  # as `sim-harness paper-flights` reports them
     write_truth_csv(truth, out / "truth.csv")
     if make_figures and series is not None:
         summary["figures"] = [p.name for p in figures(cfg, {"_series": series}, out / "figures")]
